@@ -1,0 +1,15 @@
+"""envmap_jax: differentiable environment lighting in JAX.
+
+Stages (DESIGN.md): maps (what a map is) -> lighting (what a map does to a surface) ->
+render (images of objects under a map); inverse (maps from photos) builds on all three.
+Every public function is pure and composes with jax.jit, jax.grad, jax.jvp and jax.vmap.
+"""
+
+from . import errors
+from .errors import *  # noqa: F401,F403  (typed exceptions are part of the API)
+from .maps import *  # noqa: F401,F403
+from .lighting import *  # noqa: F401,F403
+from .render import *  # noqa: F401,F403
+from .inverse import *  # noqa: F401,F403
+
+__version__ = "0.1.0"

@@ -1,0 +1,3 @@
+"""inverse stage (see DESIGN.md)."""
+
+__all__: list[str] = []

@@ -1,0 +1,3 @@
+"""lighting stage (see DESIGN.md)."""
+
+__all__: list[str] = []

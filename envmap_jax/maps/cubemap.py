@@ -1,0 +1,321 @@
+"""Cube maps: face selection, texel directions and solid angles, seamless bilinear lookup,
+area-correct mip chains and level-of-detail (trilinear) lookup.
+
+Convention (DESIGN.md, = OpenGL ``samplerCube``, nvdiffrast, Filament): faces in the
+order +X, -X, +Y, -Y, +Z, -Z. A direction ``d`` picks the face of its largest component
+(ties go to X before Y before Z) and the face coordinates
+
+    face  ma    sc    tc
+    +X    +x    -z    -y
+    -X    -x    +z    -y
+    +Y    +y    +x    +z
+    -Y    -y    +x    -z
+    +Z    +z    +x    -y
+    -Z    -z    -x    -y
+
+    s = (sc / |ma| + 1) / 2,   t = (tc / |ma| + 1) / 2.
+
+A face image is stored top row first: column ~ s (left to right), row ~ t (top to
+bottom), texel ``(i, j)`` centred at ``s = (j + 0.5) / S``, ``t = (i + 0.5) / S``.
+
+Seamless filtering: each face is padded with a one-texel border copied from the
+neighbouring faces (the texel across an edge is the neighbour's edge texel), and the
+missing fourth texel at each of the 8 corners is the mean of the three texels that meet
+there, identical on all three faces. Bilinear filtering of the padded face is then
+continuous across all 12 edges and at the corners, and a lookup is one face, four
+texels, no branches.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+FACE_NAMES = ("+X", "-X", "+Y", "-Y", "+Z", "-Z")
+
+
+class CubeMap(eqx.Module):
+    """An environment map on the six faces of a cube.
+
+    ``faces``: (6, S, S, C) radiance, faces in OpenGL order, rows top first (see module doc).
+    """
+
+    faces: Float[Array, "6 S S C"]
+
+    def __check_init__(self):
+        shape = getattr(self.faces, "shape", None)
+        if shape is None or len(shape) != 4 or shape[0] != 6 or shape[1] != shape[2]:
+            raise ValueError(
+                f"CubeMap faces must have shape (6, S, S, C) with square faces; got {shape}"
+            )
+
+    @property
+    def size(self) -> int:
+        return int(self.faces.shape[1])
+
+    @property
+    def channels(self) -> int:
+        return int(self.faces.shape[3])
+
+
+# --------------------------------------------------------------------------------------
+# Face selection and its inverse
+
+
+def _face_select(x, y, z, xp):
+    """Face index and (sc, tc, ma) for direction components, in numpy or jax (``xp``)."""
+    ax, ay, az = xp.abs(x), xp.abs(y), xp.abs(z)
+    is_x = (ax >= ay) & (ax >= az)
+    is_y = (~is_x) & (ay >= az)
+    face = xp.where(
+        is_x, xp.where(x >= 0, 0, 1), xp.where(is_y, xp.where(y >= 0, 2, 3), xp.where(z >= 0, 4, 5))
+    )
+    sc = xp.where(is_x, xp.where(x >= 0, -z, z), xp.where(is_y, x, xp.where(z >= 0, x, -x)))
+    tc = xp.where(is_x, -y, xp.where(is_y, xp.where(y >= 0, z, -z), -y))
+    ma = xp.where(is_x, ax, xp.where(is_y, ay, az))
+    return face, sc, tc, ma
+
+
+def face_st(
+    dirs: Float[Array, "... 3"],
+) -> tuple[Int[Array, "..."], Float[Array, "..."], Float[Array, "..."]]:
+    """Face index and ``(s, t)`` in [0, 1] for each direction (any length; zero -> face 0)."""
+    dirs = jnp.asarray(dirs)
+    face, sc, tc, ma = _face_select(dirs[..., 0], dirs[..., 1], dirs[..., 2], jnp)
+    ok = ma > 0
+    inv = jnp.where(ok, 1.0 / jnp.where(ok, ma, 1.0), 0.0)
+    s = 0.5 * (sc * inv + 1.0)
+    t = 0.5 * (tc * inv + 1.0)
+    return face.astype(jnp.int32), s, t
+
+
+def _face_point(face, sc, tc, xp):
+    """Point on the cube (unnormalised direction) for face coordinates sc, tc in [-1, 1]."""
+    one = xp.ones_like(sc)
+    table = [
+        (one, -tc, -sc),  # +X
+        (-one, -tc, sc),  # -X
+        (sc, one, tc),  # +Y
+        (sc, -one, -tc),  # -Y
+        (sc, -tc, one),  # +Z
+        (-sc, -tc, -one),  # -Z
+    ]
+    out = xp.zeros(sc.shape + (3,), dtype=sc.dtype)
+    for f, (a, b, c) in enumerate(table):
+        out = xp.where((face == f)[..., None], xp.stack([a, b, c], axis=-1), out)
+    return out
+
+
+def face_st_to_dir(
+    face: Int[Array, "..."], s: Float[Array, "..."], t: Float[Array, "..."]
+) -> Float[Array, "... 3"]:
+    """Unit direction for face index and ``(s, t)`` (the inverse of :func:`face_st`)."""
+    from .sphere import safe_normalize
+
+    s = jnp.asarray(s)
+    p = _face_point(jnp.asarray(face), 2.0 * s - 1.0, 2.0 * jnp.asarray(t) - 1.0, jnp)
+    return safe_normalize(p)
+
+
+@functools.lru_cache(maxsize=32)
+def _texel_grid_np(size: int) -> np.ndarray:
+    """float64 unit directions of all texel centres, (6, S, S, 3)."""
+    c = (np.arange(size) + 0.5) / size * 2.0 - 1.0
+    tc, sc = np.meshgrid(c, c, indexing="ij")
+    face = np.broadcast_to(np.arange(6)[:, None, None], (6, size, size))
+    p = _face_point(face, np.broadcast_to(sc, face.shape), np.broadcast_to(tc, face.shape), np)
+    return p / np.linalg.norm(p, axis=-1, keepdims=True)
+
+
+def texel_directions(size: int, dtype=jnp.float32) -> Float[Array, "6 S S 3"]:
+    """Unit directions through the texel centres of a cube map of face size ``size``."""
+    return jnp.asarray(_texel_grid_np(size), dtype=dtype)
+
+
+def _area_element(x, y):
+    return np.arctan2(x * y, np.sqrt(x * x + y * y + 1.0))
+
+
+@functools.lru_cache(maxsize=32)
+def _solid_angles_np(size: int) -> np.ndarray:
+    e = np.linspace(-1.0, 1.0, size + 1)
+    x0, x1 = e[:-1][None, :], e[1:][None, :]
+    y0, y1 = e[:-1][:, None], e[1:][:, None]
+    # Exact solid angle of a rectangle on the plane z = 1: inclusion-exclusion of the
+    # area element A(x, y) = atan(xy / sqrt(x^2 + y^2 + 1)).
+    w = _area_element(x1, y1) - _area_element(x0, y1) - _area_element(x1, y0) + _area_element(x0, y0)
+    return np.broadcast_to(w, (6, size, size)).copy()
+
+
+def texel_solid_angles(size: int, dtype=jnp.float32) -> Float[Array, "6 S S"]:
+    """Exact solid angle (steradians) of every texel; they sum to 4 pi."""
+    return jnp.asarray(_solid_angles_np(size), dtype=dtype)
+
+
+# --------------------------------------------------------------------------------------
+# Seamless padding
+
+
+@functools.lru_cache(maxsize=32)
+def _pad_tables(size: int):
+    """Source texel (flat index into (6*S*S)) for each padded texel, and the corner fix-up.
+
+    Returns ``src`` (6, S+2, S+2) int32 and ``corners``: (24, 3) flat *padded* indices of
+    the three texels averaged into each corner pad (own corner and its two edge pads), with
+    ``corner_pos`` (24,) the flat padded positions they are written to.
+    """
+    p = size + 2
+    ii, jj = np.meshgrid(np.arange(p) - 1, np.arange(p) - 1, indexing="ij")
+    face = np.broadcast_to(np.arange(6)[:, None, None], (6, p, p))
+    ii = np.broadcast_to(ii, face.shape)
+    jj = np.broadcast_to(jj, face.shape)
+    sc = (jj + 0.5) / size * 2.0 - 1.0
+    tc = (ii + 0.5) / size * 2.0 - 1.0
+    pt = _face_point(face, sc.astype(np.float64), tc.astype(np.float64), np)
+    f2, sc2, tc2, ma2 = _face_select(pt[..., 0], pt[..., 1], pt[..., 2], np)
+    # The point half a texel beyond an edge, projected onto the cube, falls inside the
+    # neighbour's edge texel (see module doc), so its nearest texel is the one to copy.
+    j2 = np.clip(np.floor((sc2 / ma2 + 1.0) * 0.5 * size), 0, size - 1).astype(np.int64)
+    i2 = np.clip(np.floor((tc2 / ma2 + 1.0) * 0.5 * size), 0, size - 1).astype(np.int64)
+    inside = (ii >= 0) & (ii < size) & (jj >= 0) & (jj < size)
+    f2 = np.where(inside, face, f2)
+    i2 = np.where(inside, ii, i2)
+    j2 = np.where(inside, jj, j2)
+    src = (f2 * size + i2) * size + j2
+
+    corner_pos, corners = [], []
+    for f in range(6):
+        for ci, ni in ((0, 1), (p - 1, p - 2)):
+            for cj, nj in ((0, 1), (p - 1, p - 2)):
+                base = f * p * p
+                corner_pos.append(base + ci * p + cj)
+                corners.append([base + ni * p + nj, base + ci * p + nj, base + ni * p + cj])
+    return (
+        src.astype(np.int32),
+        np.asarray(corners, dtype=np.int32),
+        np.asarray(corner_pos, dtype=np.int32),
+    )
+
+
+def padded_faces(faces: Float[Array, "6 S S C"]) -> Float[Array, "6 S+2 S+2 C"]:
+    """Faces with a one-texel seamless border (neighbour texels; corners = mean of three)."""
+    size, chans = faces.shape[1], faces.shape[3]
+    src, corners, corner_pos = _pad_tables(size)
+    flat = faces.reshape(6 * size * size, chans)
+    padded = flat[src.reshape(-1)]
+    corner_vals = padded[corners].mean(axis=1)
+    padded = padded.at[corner_pos].set(corner_vals)
+    return padded.reshape(6, size + 2, size + 2, chans)
+
+
+# --------------------------------------------------------------------------------------
+# Lookups
+
+
+def _bilinear_flat(flat, face, s, t, size, offset):
+    """Bilinear sample of padded, flattened faces of face size ``size`` (may be traced)."""
+    p = size + 2
+    sizef = size.astype(s.dtype) if hasattr(size, "astype") else float(size)
+    x = s * sizef + 0.5
+    y = t * sizef + 0.5
+    x0f = jnp.clip(jnp.floor(x), 0.0, sizef)
+    y0f = jnp.clip(jnp.floor(y), 0.0, sizef)
+    fx = jnp.clip(x - x0f, 0.0, 1.0)[..., None]
+    fy = jnp.clip(y - y0f, 0.0, 1.0)[..., None]
+    x0 = x0f.astype(jnp.int32)
+    y0 = y0f.astype(jnp.int32)
+    base = offset + (face * p + y0) * p + x0
+    v00 = flat[base]
+    v01 = flat[base + 1]
+    v10 = flat[base + p]
+    v11 = flat[base + p + 1]
+    top = v00 + fx * (v01 - v00)
+    bot = v10 + fx * (v11 - v10)
+    return top + fy * (bot - top)
+
+
+def lookup_cube(
+    cube: CubeMap, dirs: Float[Array, "... 3"], filter: str = "bilinear"
+) -> Float[Array, "... C"]:
+    """Radiance of ``cube`` looking along ``dirs`` (any length), seamless bilinear or nearest."""
+    faces = cube.faces
+    size, chans = faces.shape[1], faces.shape[3]
+    face, s, t = face_st(dirs)
+    if filter == "nearest":
+        j = jnp.clip(jnp.floor(s * size), 0, size - 1).astype(jnp.int32)
+        i = jnp.clip(jnp.floor(t * size), 0, size - 1).astype(jnp.int32)
+        return faces.reshape(-1, chans)[(face * size + i) * size + j]
+    if filter != "bilinear":
+        raise ValueError(f"unknown filter {filter!r}; use 'bilinear' or 'nearest'")
+    flat = padded_faces(faces).reshape(-1, chans)
+    return _bilinear_flat(flat, face, s, t, size, 0)
+
+
+# --------------------------------------------------------------------------------------
+# Mip chains
+
+
+class CubeMip(eqx.Module):
+    """A mip chain of cube maps, ``levels[0]`` the finest; each level halves the face size."""
+
+    levels: tuple[CubeMap, ...]
+
+    @property
+    def num_levels(self) -> int:
+        return len(self.levels)
+
+
+def downsample_cube(cube: CubeMap) -> CubeMap:
+    """Area-correct 2x2 reduction: each parent is the solid-angle-weighted mean of its 4 children.
+
+    This keeps the integral of L over the sphere exactly (up to rounding).
+    """
+    faces = cube.faces
+    size = faces.shape[1]
+    if size % 2:
+        raise ValueError(f"cannot halve a cube map of odd face size {size}")
+    w = texel_solid_angles(size, faces.dtype)[..., None]
+    h = size // 2
+    num = (faces * w).reshape(6, h, 2, h, 2, -1).sum(axis=(2, 4))
+    den = w.reshape(6, h, 2, h, 2, 1).sum(axis=(2, 4))
+    return CubeMap(num / den)
+
+
+def mipmap(cube: CubeMap, levels: int | None = None) -> CubeMip:
+    """Mip chain down to face size 1 (or ``levels`` levels), area-correct at every step."""
+    out = [cube]
+    while out[-1].size % 2 == 0 and out[-1].size > 1 and (levels is None or len(out) < levels):
+        out.append(downsample_cube(out[-1]))
+    if levels is not None and len(out) < levels:
+        raise ValueError(f"face size {cube.size} gives only {len(out)} mip levels, not {levels}")
+    return CubeMip(tuple(out))
+
+
+def lookup_lod(
+    mip: CubeMip, dirs: Float[Array, "... 3"], lod: Float[Array, "..."] | float
+) -> Float[Array, "... C"]:
+    """Trilinear lookup: bilinear (seamless) on levels floor(lod) and floor(lod)+1, blended.
+
+    ``lod`` is clamped to [0, num_levels - 1]; lod 0 is the finest level.
+    """
+    sizes = [lv.size for lv in mip.levels]
+    chans = mip.levels[0].channels
+    flats = [padded_faces(lv.faces).reshape(-1, chans) for lv in mip.levels]
+    offsets = np.cumsum([0] + [f.shape[0] for f in flats[:-1]]).astype(np.int32)
+    flat = jnp.concatenate(flats, axis=0)
+    face, s, t = face_st(dirs)
+    nl = len(sizes)
+    lod = jnp.clip(jnp.broadcast_to(jnp.asarray(lod, s.dtype), s.shape), 0.0, nl - 1.0)
+    l0 = jnp.clip(jnp.floor(lod), 0, max(nl - 2, 0)).astype(jnp.int32)
+    frac = (lod - l0.astype(lod.dtype))[..., None]
+    size_tab = jnp.asarray(sizes, jnp.int32)
+    off_tab = jnp.asarray(offsets, jnp.int32)
+    l1 = jnp.minimum(l0 + 1, nl - 1)
+    a = _bilinear_flat(flat, face, s, t, size_tab[l0], off_tab[l0])
+    b = _bilinear_flat(flat, face, s, t, size_tab[l1], off_tab[l1])
+    return a + frac * (b - a)

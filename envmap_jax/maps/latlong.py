@@ -1,0 +1,137 @@
+"""Lat-long (equirectangular) maps and their lookup; named conventions of other systems.
+
+Our convention (DESIGN.md) is OpenEXR's and Mitsuba 3's: row 0 is +Y, the centre column
+looks along +Z, +X sits at u = 0.25, longitude decreases left to right,
+
+    u = atan2(x, -z) / (2 pi)  (mod 1),     v = acos(y) / pi,
+
+texel ``(i, j)`` centred at ``((j + 0.5) / W, (i + 0.5) / H)``. Inverse:
+``x = sin(pi v) sin(2 pi u)``, ``y = cos(pi v)``, ``z = -sin(pi v) cos(2 pi u)``.
+
+Bilinear lookup wraps in longitude. Above the first and below the last row it blends
+toward the pole value, the mean of that row, so the lookup is continuous *at* the pole
+(where longitude is undefined) and its gradients are finite there.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .sphere import safe_atan2, safe_norm
+
+
+class LatLong(eqx.Module):
+    """An equirectangular environment map, ``image`` (H, W, C), OpenEXR/Mitsuba orientation."""
+
+    image: Float[Array, "H W C"]
+
+    def __check_init__(self):
+        shape = getattr(self.image, "shape", None)
+        if shape is None or len(shape) != 3 or shape[0] < 1 or shape[1] < 1:
+            raise ValueError(f"LatLong image must have shape (H, W, C); got {shape}")
+
+    @property
+    def height(self) -> int:
+        return int(self.image.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.image.shape[1])
+
+    @property
+    def channels(self) -> int:
+        return int(self.image.shape[2])
+
+
+def dir_to_uv(dirs: Float[Array, "... 3"]) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
+    """``(u, v)`` in [0, 1) x [0, 1] for directions of any length (zero -> (0, 0))."""
+    x, y, z = dirs[..., 0], dirs[..., 1], dirs[..., 2]
+    u = safe_atan2(x, -z) * (0.5 / np.pi)
+    u = jnp.where(u < 0, u + 1.0, u)
+    rho = safe_norm(jnp.stack([x, z], axis=-1))
+    v = safe_atan2(rho, y) * (1.0 / np.pi)
+    return u, v
+
+
+def uv_to_dir(u: Float[Array, "..."], v: Float[Array, "..."], xp=jnp) -> Float[Array, "... 3"]:
+    """Unit direction for lat-long coordinates (the inverse of :func:`dir_to_uv`)."""
+    theta, phi = np.pi * v, 2.0 * np.pi * u
+    st = xp.sin(theta)
+    return xp.stack([st * xp.sin(phi), xp.cos(theta), -st * xp.cos(phi)], axis=-1)
+
+
+@functools.lru_cache(maxsize=32)
+def _texel_grid_np(height: int, width: int) -> np.ndarray:
+    v = (np.arange(height) + 0.5) / height
+    u = (np.arange(width) + 0.5) / width
+    vv, uu = np.meshgrid(v, u, indexing="ij")
+    return uv_to_dir(uu, vv, xp=np)
+
+
+def texel_directions(height: int, width: int | None = None, dtype=jnp.float32) -> Float[Array, "H W 3"]:
+    """Unit directions of texel centres of an H x W lat-long map (W defaults to 2H)."""
+    width = 2 * height if width is None else width
+    return jnp.asarray(_texel_grid_np(height, width), dtype=dtype)
+
+
+@functools.lru_cache(maxsize=32)
+def _solid_angles_np(height: int, width: int) -> np.ndarray:
+    c = np.cos(np.pi * np.arange(height + 1) / height)
+    row = (c[:-1] - c[1:]) * (2.0 * np.pi / width)
+    return np.broadcast_to(row[:, None], (height, width)).copy()
+
+
+def texel_solid_angles(height: int, width: int | None = None, dtype=jnp.float32) -> Float[Array, "H W"]:
+    """Exact solid angle of each texel, ``(2 pi / W)(cos theta_i - cos theta_{i+1})``; sums to 4 pi."""
+    width = 2 * height if width is None else width
+    return jnp.asarray(_solid_angles_np(height, width), dtype=dtype)
+
+
+def lookup_latlong(
+    env: LatLong, dirs: Float[Array, "... 3"], filter: str = "bilinear"
+) -> Float[Array, "... C"]:
+    """Radiance of a lat-long map looking along ``dirs``; bilinear (seamless) or nearest."""
+    img = env.image
+    h, w, c = img.shape
+    u, v = dir_to_uv(jnp.asarray(dirs))
+    if filter == "nearest":
+        j = jnp.clip(jnp.floor(u * w), 0, w - 1).astype(jnp.int32)
+        i = jnp.clip(jnp.floor(v * h), 0, h - 1).astype(jnp.int32)
+        return img.reshape(-1, c)[i * w + j]
+    if filter != "bilinear":
+        raise ValueError(f"unknown filter {filter!r}; use 'bilinear' or 'nearest'")
+    top = jnp.broadcast_to(img[:1].mean(axis=1, keepdims=True), (1, w, c))
+    bot = jnp.broadcast_to(img[-1:].mean(axis=1, keepdims=True), (1, w, c))
+    flat = jnp.concatenate([top, img, bot], axis=0).reshape(-1, c)
+    x = u * w - 0.5
+    y = v * h + 0.5  # row in the padded image
+    x0f = jnp.floor(x)
+    y0f = jnp.clip(jnp.floor(y), 0.0, float(h))
+    fx = (x - x0f)[..., None]
+    fy = jnp.clip(y - y0f, 0.0, 1.0)[..., None]
+    x0 = x0f.astype(jnp.int32) % w
+    x1 = (x0 + 1) % w
+    row0 = y0f.astype(jnp.int32) * w
+    row1 = row0 + w
+    v00, v01 = flat[row0 + x0], flat[row0 + x1]
+    v10, v11 = flat[row1 + x0], flat[row1 + x1]
+    a = v00 + fx * (v01 - v00)
+    b = v10 + fx * (v11 - v10)
+    return a + fy * (b - a)
+
+
+# --------------------------------------------------------------------------------------
+# Named conventions: each is a rotation/reflection between that system's "lat-long
+# direction" and ours. ``to_ours[name]`` maps a direction expressed in the other system's
+# frame to the direction that addresses the same pixel in our convention:
+#     pixel(u, v) in system `name` shows the direction d_name = f_name(u, v);
+#     our lookup at M @ d_name returns that pixel.
+# The defining formulas of each system are restated in tests/test_latlong.py and checked
+# there independently.
+
+CONVENTIONS = ("openexr", "mitsuba", "skylibs", "nvdiffrec", "usc", "threejs", "blender", "py360convert")

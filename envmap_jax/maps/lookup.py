@@ -1,0 +1,29 @@
+"""One lookup for every map type: ``lookup(env, dirs, filter)``."""
+
+from __future__ import annotations
+
+from jaxtyping import Array, Float
+
+from .cubemap import CubeMap, CubeMip, lookup_cube, lookup_lod
+from .latlong import LatLong, lookup_latlong
+from .probe_maps import Angular, MirrorBall, lookup_probe
+
+EnvMap = CubeMap | LatLong | MirrorBall | Angular
+
+
+def lookup(env: EnvMap, dirs: Float[Array, "... 3"], filter: str = "bilinear") -> Float[Array, "... C"]:
+    """Radiance ``L(w)`` of ``env`` for directions ``dirs`` (..., 3) of any non-zero length.
+
+    ``filter``: ``"bilinear"`` (seamless across cube edges and corners, wrapping in
+    longitude, continuous at the poles) or ``"nearest"``. Pure; jit/grad/vmap-able in
+    both the map and the directions.
+    """
+    if isinstance(env, CubeMap):
+        return lookup_cube(env, dirs, filter)
+    if isinstance(env, LatLong):
+        return lookup_latlong(env, dirs, filter)
+    if isinstance(env, (MirrorBall, Angular)):
+        return lookup_probe(env, dirs, filter)
+    if isinstance(env, CubeMip):
+        return lookup_lod(env, dirs, 0.0)
+    raise TypeError(f"lookup needs a CubeMap, LatLong, MirrorBall or Angular map, not {type(env).__name__}")

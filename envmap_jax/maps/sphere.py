@@ -1,0 +1,121 @@
+"""Directions on the unit sphere: safe normalisation, reflection, frames, rotations.
+
+Conventions (DESIGN.md): right-handed world frame, +Y up. A direction ``w`` means
+"light arriving from ``w``"; ``L(w)`` is the radiance seen looking along ``w``.
+
+Every function takes arrays with leading batch dimensions, ``(..., 3)``, and is finite in
+value and gradient for every input, the zero vector included: where a quantity is
+singular we use the double-``where`` pattern so that the unused branch never sees the
+singular argument (otherwise ``grad`` would propagate ``0 * inf = nan``).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+_TINY = 1e-30
+
+
+def dot(a: Float[Array, "... 3"], b: Float[Array, "... 3"]) -> Float[Array, "..."]:
+    """Euclidean inner product over the last axis."""
+    return jnp.sum(a * b, axis=-1)
+
+
+def safe_norm(v: Float[Array, "... d"], axis: int = -1) -> Float[Array, "..."]:
+    """``|v|`` with a zero (not NaN) gradient at ``v = 0``."""
+    sq = jnp.sum(v * v, axis=axis)
+    pos = sq > _TINY
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def safe_sqrt(x: Float[Array, "..."]) -> Float[Array, "..."]:
+    """``sqrt(max(x, 0))`` with a finite gradient at and below zero."""
+    pos = x > _TINY
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def safe_normalize(
+    v: Float[Array, "... 3"], fallback: tuple[float, float, float] = (0.0, 0.0, 1.0)
+) -> Float[Array, "... 3"]:
+    """``v / |v|``; the zero vector maps to ``fallback`` (default +Z) with zero gradient.
+
+    Inputs need not be unit length. Values and gradients are finite for all inputs.
+    """
+    v = jnp.asarray(v)
+    sq = jnp.sum(v * v, axis=-1, keepdims=True)
+    pos = sq > _TINY
+    inv = jax.lax.rsqrt(jnp.where(pos, sq, 1.0))
+    fb = jnp.asarray(fallback, dtype=v.dtype)
+    return jnp.where(pos, v * inv, fb)
+
+
+def safe_atan2(y: Float[Array, "..."], x: Float[Array, "..."]) -> Float[Array, "..."]:
+    """``atan2(y, x)`` that is 0 with a zero gradient at ``x = y = 0`` (not NaN)."""
+    ok = (jnp.abs(x) + jnp.abs(y)) > 0
+    return jnp.where(ok, jnp.arctan2(jnp.where(ok, y, 0.0), jnp.where(ok, x, 1.0)), 0.0)
+
+
+def reflect(i: Float[Array, "... 3"], n: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+    """GLSL ``reflect``: ``i - 2 (n . i) n`` for an incident direction ``i`` and unit normal ``n``.
+
+    The mirror direction seen by a viewer at ``v`` (pointing from the surface to the eye)
+    is ``reflect(-v, n) = 2 (n . v) n - v``.
+    """
+    return i - 2.0 * dot(n, i)[..., None] * n
+
+
+def frame(n: Float[Array, "... 3"]) -> tuple[Float[Array, "... 3"], Float[Array, "... 3"]]:
+    """An orthonormal tangent frame ``(t, b)`` with ``t x b = n`` for unit ``n``.
+
+    Duff et al. 2017 ("Building an orthonormal basis, revisited"): branch-free except for
+    the sign of ``n_z``, continuous everywhere else, exact at ``n = -Z``.
+    """
+    x, y, z = n[..., 0], n[..., 1], n[..., 2]
+    s = jnp.where(z >= 0, 1.0, -1.0)
+    a = -1.0 / (s + z)
+    b = x * y * a
+    t = jnp.stack([1.0 + s * x * x * a, s * b, -s * x], axis=-1)
+    bb = jnp.stack([b, s + y * y * a, -y], axis=-1)
+    return t, bb
+
+
+def rotation_matrix(yaw: float, pitch: float = 0.0, roll: float = 0.0, degrees: bool = True):
+    """3x3 rotation ``R = R_y(yaw) R_x(pitch) R_z(roll)`` (right-handed, +Y up).
+
+    ``yaw`` turns about +Y (positive = counter-clockwise seen from above, +Z toward +X),
+    ``pitch`` about +X, ``roll`` about +Z. Works on traced values.
+    """
+    yaw, pitch, roll = (jnp.asarray(a, dtype=jnp.float32) for a in (yaw, pitch, roll))
+    if degrees:
+        yaw, pitch, roll = jnp.deg2rad(yaw), jnp.deg2rad(pitch), jnp.deg2rad(roll)
+    cy, sy = jnp.cos(yaw), jnp.sin(yaw)
+    cp, sp = jnp.cos(pitch), jnp.sin(pitch)
+    cr, sr = jnp.cos(roll), jnp.sin(roll)
+    one, zero = jnp.ones_like(cy), jnp.zeros_like(cy)
+    ry = jnp.array([[cy, zero, sy], [zero, one, zero], [-sy, zero, cy]])
+    rx = jnp.array([[one, zero, zero], [zero, cp, -sp], [zero, sp, cp]])
+    rz = jnp.array([[cr, -sr, zero], [sr, cr, zero], [zero, zero, one]])
+    return ry @ rx @ rz
+
+
+def rotate(r: Float[Array, "3 3"], dirs: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+    """Apply ``R`` to each direction: ``R @ w``."""
+    return jnp.einsum("ij,...j->...i", r, dirs)
+
+
+def fibonacci_sphere(n: int) -> np.ndarray:
+    """``n`` nearly uniform unit directions (spherical Fibonacci lattice), float64 numpy."""
+    k = np.arange(n) + 0.5
+    y = 1.0 - 2.0 * k / n
+    r = np.sqrt(np.maximum(0.0, 1.0 - y * y))
+    phi = k * np.pi * (3.0 - np.sqrt(5.0))
+    return np.stack([r * np.cos(phi), y, r * np.sin(phi)], axis=-1)
+
+
+def uniform_sphere(key: jax.Array, shape: tuple[int, ...]) -> Float[Array, "... 3"]:
+    """Uniform random unit directions of the given batch shape."""
+    v = jax.random.normal(key, shape + (3,))
+    return safe_normalize(v)

@@ -1,0 +1,3 @@
+"""render stage (see DESIGN.md)."""
+
+__all__: list[str] = []
