@@ -11,6 +11,7 @@ texel ``(i, j)`` centred at ``((j + 0.5) / W, (i + 0.5) / H)``. Inverse:
 Bilinear lookup wraps in longitude. Above the first and below the last row it blends
 toward the pole value, the mean of that row, so the lookup is continuous *at* the pole
 (where longitude is undefined) and its gradients are finite there.
+Other systems' lat-long conventions are converted in :mod:`envmap_jax.maps.convert`.
 """
 
 from __future__ import annotations
@@ -123,15 +124,3 @@ def lookup_latlong(
     a = v00 + fx * (v01 - v00)
     b = v10 + fx * (v11 - v10)
     return a + fy * (b - a)
-
-
-# --------------------------------------------------------------------------------------
-# Named conventions: each is a rotation/reflection between that system's "lat-long
-# direction" and ours. ``to_ours[name]`` maps a direction expressed in the other system's
-# frame to the direction that addresses the same pixel in our convention:
-#     pixel(u, v) in system `name` shows the direction d_name = f_name(u, v);
-#     our lookup at M @ d_name returns that pixel.
-# The defining formulas of each system are restated in tests/test_latlong.py and checked
-# there independently.
-
-CONVENTIONS = ("openexr", "mitsuba", "skylibs", "nvdiffrec", "usc", "threejs", "blender", "py360convert")

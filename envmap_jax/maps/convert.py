@@ -1,0 +1,261 @@
+"""Resampling between map representations, rotations, and named lat-long conventions.
+
+Every conversion evaluates the source's bilinear interpolant ``L(w)`` on the texel grid
+of a ``k`` times finer target and averages each ``k x k`` block weighted by the exact
+solid angles of the fine texels:
+
+    T_i = sum_{j in i} Omega_j L(w_j) / sum_{j in i} Omega_j.
+
+So every target texel holds the area mean of ``L`` over its footprint: downsampling is
+area-correct and the energy ``integral L dOmega = sum_i Omega_i T_i`` is kept up to the
+quadrature error of the sub-grid; upsampling (k = 1) is plain bilinear. ``k`` defaults to
+four times the ratio of target to source texel spacing (1 when upsampling 2x or more).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from . import cubemap as _cube
+from . import latlong as _ll
+from . import probe_maps as _probe
+from .cubemap import CubeMap
+from .latlong import LatLong
+from .lookup import EnvMap, lookup
+from .probe_maps import Angular, MirrorBall
+from .sphere import rotate, rotation_matrix
+
+
+def texel_spacing(env: EnvMap) -> float:
+    """Angular spacing (radians) of the map's texels at their finest relevant place."""
+    if isinstance(env, CubeMap):
+        return (math.pi / 2.0) / env.size
+    if isinstance(env, LatLong):
+        return math.pi / env.height
+    if isinstance(env, MirrorBall):
+        # Near the centre a pixel of the ball spans 2 * (2 / N) radians of reflection.
+        return 4.0 / env.image.shape[0]
+    if isinstance(env, Angular):
+        return 2.0 * math.pi / env.image.shape[0]
+    raise TypeError(f"not an environment map: {type(env).__name__}")
+
+
+def _auto_supersample(src: EnvMap, target_spacing: float) -> int:
+    """Sub-samples per target texel side: 1 (bilinear) when upsampling by 2x or more, else
+    4 per source texel spacing, which keeps a one-texel sun's energy to ~0.1 % (k = 2: ~0.4 %)."""
+    ratio = target_spacing / texel_spacing(src)
+    if ratio <= 0.5:
+        return 1
+    return int(min(16, max(2, math.ceil(4.0 * ratio - 1e-9))))
+
+
+def _sampler(src: EnvMap, rotation):
+    """``f(dirs) -> L`` of the source, optionally rotated: f(w) = L_src(R^T w)."""
+    if rotation is None:
+        return lambda d: lookup(src, d)
+    rt = jnp.asarray(rotation, jnp.float32).T
+    return lambda d: lookup(src, rotate(rt, d))
+
+
+def _block_mean(vals, weights, k):
+    """Solid-angle-weighted mean over k x k blocks of (..., A*k, B*k, C) fine samples."""
+    *lead, ak, bk, c = vals.shape
+    a, b = ak // k, bk // k
+    v = (vals * weights[..., None]).reshape(*lead, a, k, b, k, c).sum(axis=(-4, -2))
+    w = weights.reshape(*lead, a, k, b, k).sum(axis=(-3, -1))
+    return v / w[..., None]
+
+
+def to_cube(env: EnvMap, size: int, supersample: int | None = None, rotation=None) -> CubeMap:
+    """Resample any map to a ``CubeMap`` of face size ``size`` (area-correct, see module doc).
+
+    ``rotation``: optional 3x3 matrix R; the result is the map rotated by R,
+    ``L_out(w) = L_in(R^T w)``.
+    """
+    if size < 1:
+        raise ValueError(f"cube face size must be positive, got {size}")
+    k = supersample or _auto_supersample(env, (math.pi / 2.0) / size)
+    fine = size * k
+    dirs = _cube.texel_directions(fine)
+    weights = _cube.texel_solid_angles(fine)
+    sample = jax.jit(lambda d, w: _block_mean(_sampler(env, rotation)(d)[None], w[None], k)[0])
+    faces = [sample(dirs[f], weights[f]) for f in range(6)]  # per face: bounded memory
+    return CubeMap(jnp.stack(faces, axis=0))
+
+
+def to_latlong(
+    env: EnvMap,
+    height: int,
+    width: int | None = None,
+    supersample: int | None = None,
+    rotation=None,
+) -> LatLong:
+    """Resample any map to a ``LatLong`` of ``height`` x ``width`` (default 2 * height)."""
+    width = 2 * height if width is None else width
+    if height < 1 or width < 1:
+        raise ValueError(f"lat-long size must be positive, got {height}x{width}")
+    k = supersample or _auto_supersample(env, math.pi / height)
+    fh, fw = height * k, width * k
+    dirs = _ll.texel_directions(fh, fw)
+    weights = _ll.texel_solid_angles(fh, fw)
+    rows_per_block = max(1, min(height, (1 << 22) // max(1, fw * k)))
+    sample = jax.jit(lambda d, w: _block_mean(_sampler(env, rotation)(d), w, k))
+    blocks = []
+    for r0 in range(0, height, rows_per_block):  # row blocks: bounded memory
+        r1 = min(height, r0 + rows_per_block)
+        blocks.append(sample(dirs[r0 * k : r1 * k], weights[r0 * k : r1 * k]))
+    return LatLong(jnp.concatenate(blocks, axis=0))
+
+
+def _probe_weights(kind: str, n: int) -> np.ndarray:
+    """Solid angle per pixel (N, N) of a probe image; 0 outside the disc."""
+    a, b = _probe.pixel_ab(n)
+    rho = np.sqrt(a * a + b * b)
+    da = (2.0 / n) ** 2
+    if kind == "mirrorball":
+        w = np.full((n, n), 4.0 * da)
+    else:
+        theta = np.pi * np.minimum(rho, 1.0)
+        w = np.pi**2 * np.where(rho > 1e-12, np.sin(theta) / np.maximum(theta, 1e-12), 1.0) * da
+    return np.where(rho <= 1.0, w, 0.0)
+
+
+def _to_probe(env: EnvMap, size: int, kind: str, supersample: int | None, rotation) -> jnp.ndarray:
+    if size < 1:
+        raise ValueError(f"probe size must be positive, got {size}")
+    spacing = (4.0 if kind == "mirrorball" else 2.0 * math.pi) / size
+    k = supersample or _auto_supersample(env, spacing)
+    fine = size * k
+    dirs, _ = _probe.probe_texel_directions(kind, fine)
+    w = jnp.asarray(_probe_weights(kind, fine), jnp.float32)
+    vals = _sampler(env, rotation)(dirs) * w[..., None]
+    num = vals.reshape(size, k, size, k, -1).sum(axis=(1, 3))
+    den = w.reshape(size, k, size, k).sum(axis=(1, 3))
+    return jnp.where(den[..., None] > 0, num / jnp.where(den > 0, den, 1.0)[..., None], 0.0)
+
+
+def to_mirrorball(env: EnvMap, size: int, supersample: int | None = None, rotation=None) -> MirrorBall:
+    """Render the map as a mirror-ball probe image (N, N, C); black outside the disc."""
+    return MirrorBall(_to_probe(env, size, "mirrorball", supersample, rotation))
+
+
+def to_angular(env: EnvMap, size: int, supersample: int | None = None, rotation=None) -> Angular:
+    """Render the map as a Debevec angular map (N, N, C); black outside the disc."""
+    return Angular(_to_probe(env, size, "angular", supersample, rotation))
+
+
+def rotate_env(env: EnvMap, rotation=None, *, yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0,
+               degrees: bool = True, supersample: int | None = None) -> EnvMap:
+    """The map rotated by ``rotation`` (3x3) or by yaw/pitch/roll: ``L_out(w) = L_in(R^T w)``.
+
+    The result has the input's type and resolution. Angles follow
+    :func:`envmap_jax.maps.sphere.rotation_matrix`.
+    """
+    r = rotation if rotation is not None else rotation_matrix(yaw, pitch, roll, degrees=degrees)
+    k = supersample or 2
+    if isinstance(env, CubeMap):
+        return to_cube(env, env.size, k, rotation=r)
+    if isinstance(env, LatLong):
+        return to_latlong(env, env.height, env.width, k, rotation=r)
+    if isinstance(env, MirrorBall):
+        return to_mirrorball(env, env.image.shape[0], k, rotation=r)
+    if isinstance(env, Angular):
+        return to_angular(env, env.image.shape[0], k, rotation=r)
+    raise TypeError(f"not an environment map: {type(env).__name__}")
+
+
+# --------------------------------------------------------------------------------------
+# Named lat-long conventions.
+#
+# Each system addresses a lat-long image by (u, v), u left to right in [0, 1), v top to
+# bottom, all with the top row looking up and cell-centred texels. They differ in which
+# longitude sits where. In our world frame (+Y up) every one is u_sys = s * u_ours + c
+# (mod 1), derived from the system's own formula:
+#   openexr / mitsuba : u = atan2(x, -z) / 2pi                       -> s = +1, c = 0
+#   skylibs / nvdiffrec / usc: u = 1/2 + atan2(x, -z) / 2pi (centre -Z) -> s = +1, c = 1/2
+#   threejs  (equirectUv): u = atan(dir.z, dir.x) / 2pi + 1/2 (centre +X) -> s = +1, c = 1/4
+#   blender  (Cycles direction_to_equirectangular, z-up; Blender (x, y, z) = ours (x, -z, y)):
+#            u = 1/2 - atan2(y_b, x_b) / 2pi (centre +X)              -> s = +1, c = 1/4
+#   py360convert (xyz2uv, its x, y, z taken as ours): u = atan2(x, z) / 2pi + 1/2 -> s = -1, c = 0
+#            (py360convert's frame is left-handed: its +x is a viewer's right when looking
+#            along +z, so read literally its panoramas are our mirror image.)
+
+_CONVENTION_MAP = {
+    "openexr": (1, 0.0),
+    "mitsuba": (1, 0.0),
+    "skylibs": (1, 0.5),
+    "nvdiffrec": (1, 0.5),
+    "usc": (1, 0.5),
+    "threejs": (1, 0.25),
+    "blender": (1, 0.25),
+    "py360convert": (-1, 0.0),
+}
+
+
+def convention_uv(name: str, dirs: Float[Array, "... 3"]) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
+    """(u, v) at which a lat-long image stored in convention ``name`` shows direction ``dirs``."""
+    s, c = _convention(name)
+    u, v = _ll.dir_to_uv(jnp.asarray(dirs))
+    return jnp.mod(s * u + c, 1.0), v
+
+
+def _convention(name: str) -> tuple[int, float]:
+    key = name.lower().replace("-", "").replace("_", "").replace(".", "")
+    if key not in _CONVENTION_MAP:
+        raise ValueError(f"unknown lat-long convention {name!r}; known: {', '.join(_CONVENTION_MAP)}")
+    return _CONVENTION_MAP[key]
+
+
+def _remap_columns(image, sign: int, offset: float, inverse: bool):
+    """Resample columns so that column u_out shows what column (sign*u + offset) showed.
+
+    Exact (a roll and/or flip) whenever ``offset * W`` is an integer; otherwise linear in u.
+    """
+    w = image.shape[1]
+    j = np.arange(w) + 0.5
+    if inverse:  # u_src = (u_out - offset) * sign
+        src = (j / w - offset) * sign
+    else:
+        src = sign * j / w + offset
+    x = np.mod(src * w - 0.5, w)
+    x0 = np.floor(x + 1e-9)
+    f = x - x0
+    f = np.where(np.abs(f) < 1e-9, 0.0, f)
+    x0 = x0.astype(np.int64) % w
+    x1 = (x0 + 1) % w
+    img = jnp.asarray(image)
+    if np.all(f == 0.0):
+        return img[:, x0]
+    fj = jnp.asarray(f, img.dtype)[None, :, None]
+    return img[:, x0] * (1.0 - fj) + img[:, x1] * fj
+
+
+def latlong_from_convention(image: Float[Array, "H W C"], name: str) -> LatLong:
+    """Interpret a lat-long image stored in convention ``name`` as our ``LatLong``."""
+    s, c = _convention(name)
+    return LatLong(_remap_columns(image, s, c, inverse=False))
+
+
+def latlong_to_convention(env: LatLong, name: str) -> Float[Array, "H W C"]:
+    """The image of our ``LatLong`` as stored in convention ``name``."""
+    s, c = _convention(name)
+    return _remap_columns(env.image, s, c, inverse=True)
+
+
+def convert(env: EnvMap, to: str, size: int | None = None) -> EnvMap:
+    """Convert to ``to`` in {"cube", "latlong", "mirrorball", "angular"} (size: face/height/N)."""
+    default = {
+        "cube": lambda e: max(1, int(round((math.pi / 2) / texel_spacing(e)))),
+        "latlong": lambda e: max(1, int(round(math.pi / texel_spacing(e)))),
+        "mirrorball": lambda e: max(1, int(round(4.0 / texel_spacing(e)))),
+        "angular": lambda e: max(1, int(round(2 * math.pi / texel_spacing(e)))),
+    }
+    if to not in default:
+        raise ValueError(f"unknown target {to!r}; use one of {', '.join(default)}")
+    size = size or default[to](env)
+    return {"cube": to_cube, "latlong": to_latlong, "mirrorball": to_mirrorball, "angular": to_angular}[to](env, size)
