@@ -14,6 +14,7 @@ four times the ratio of target to source texel spacing (1 when upsampling 2x or 
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -54,12 +55,8 @@ def _auto_supersample(src: EnvMap, target_spacing: float) -> int:
     return int(min(16, max(2, math.ceil(4.0 * ratio - 1e-9))))
 
 
-def _sampler(src: EnvMap, rotation):
-    """``f(dirs) -> L`` of the source, optionally rotated: f(w) = L_src(R^T w)."""
-    if rotation is None:
-        return lambda d: lookup(src, d)
-    rt = jnp.asarray(rotation, jnp.float32).T
-    return lambda d: lookup(src, rotate(rt, d))
+def _rotation_or_identity(rotation):
+    return jnp.eye(3, dtype=jnp.float32) if rotation is None else jnp.asarray(rotation, jnp.float32)
 
 
 def _block_mean(vals, weights, k):
@@ -69,6 +66,13 @@ def _block_mean(vals, weights, k):
     v = (vals * weights[..., None]).reshape(*lead, a, k, b, k, c).sum(axis=(-4, -2))
     w = weights.reshape(*lead, a, k, b, k).sum(axis=(-3, -1))
     return v / w[..., None]
+
+
+@functools.partial(jax.jit, static_argnames="k")
+def _resample_block(env, rotation, dirs, weights, k):
+    """Block means of ``L_env(R^T w)`` over fine texels ``dirs`` (A*k, B*k, 3) with ``weights``."""
+    vals = lookup(env, rotate(rotation.T, dirs))
+    return _block_mean(vals, weights, k)
 
 
 def to_cube(env: EnvMap, size: int, supersample: int | None = None, rotation=None) -> CubeMap:
@@ -83,8 +87,8 @@ def to_cube(env: EnvMap, size: int, supersample: int | None = None, rotation=Non
     fine = size * k
     dirs = _cube.texel_directions(fine)
     weights = _cube.texel_solid_angles(fine)
-    sample = jax.jit(lambda d, w: _block_mean(_sampler(env, rotation)(d)[None], w[None], k)[0])
-    faces = [sample(dirs[f], weights[f]) for f in range(6)]  # per face: bounded memory
+    r = _rotation_or_identity(rotation)
+    faces = [_resample_block(env, r, dirs[f], weights[f], k) for f in range(6)]  # bounded memory
     return CubeMap(jnp.stack(faces, axis=0))
 
 
@@ -104,11 +108,11 @@ def to_latlong(
     dirs = _ll.texel_directions(fh, fw)
     weights = _ll.texel_solid_angles(fh, fw)
     rows_per_block = max(1, min(height, (1 << 22) // max(1, fw * k)))
-    sample = jax.jit(lambda d, w: _block_mean(_sampler(env, rotation)(d), w, k))
+    r = _rotation_or_identity(rotation)
     blocks = []
     for r0 in range(0, height, rows_per_block):  # row blocks: bounded memory
         r1 = min(height, r0 + rows_per_block)
-        blocks.append(sample(dirs[r0 * k : r1 * k], weights[r0 * k : r1 * k]))
+        blocks.append(_resample_block(env, r, dirs[r0 * k : r1 * k], weights[r0 * k : r1 * k], k))
     return LatLong(jnp.concatenate(blocks, axis=0))
 
 
@@ -133,7 +137,8 @@ def _to_probe(env: EnvMap, size: int, kind: str, supersample: int | None, rotati
     fine = size * k
     dirs, _ = _probe.probe_texel_directions(kind, fine)
     w = jnp.asarray(_probe_weights(kind, fine), jnp.float32)
-    vals = _sampler(env, rotation)(dirs) * w[..., None]
+    r = _rotation_or_identity(rotation)
+    vals = lookup(env, rotate(r.T, dirs)) * w[..., None]
     num = vals.reshape(size, k, size, k, -1).sum(axis=(1, 3))
     den = w.reshape(size, k, size, k).sum(axis=(1, 3))
     return jnp.where(den[..., None] > 0, num / jnp.where(den > 0, den, 1.0)[..., None], 0.0)
@@ -157,7 +162,7 @@ def rotate_env(env: EnvMap, rotation=None, *, yaw: float = 0.0, pitch: float = 0
     :func:`envmap_jax.maps.sphere.rotation_matrix`.
     """
     r = rotation if rotation is not None else rotation_matrix(yaw, pitch, roll, degrees=degrees)
-    k = supersample or 2
+    k = supersample or _auto_supersample(env, texel_spacing(env))
     if isinstance(env, CubeMap):
         return to_cube(env, env.size, k, rotation=r)
     if isinstance(env, LatLong):

@@ -204,6 +204,7 @@ def _pad_tables(size: int):
 
 def padded_faces(faces: Float[Array, "6 S S C"]) -> Float[Array, "6 S+2 S+2 C"]:
     """Faces with a one-texel seamless border (neighbour texels; corners = mean of three)."""
+    faces = jnp.asarray(faces)
     size, chans = faces.shape[1], faces.shape[3]
     src, corners, corner_pos = _pad_tables(size)
     flat = faces.reshape(6 * size * size, chans)

@@ -8,9 +8,10 @@ looks along +Z, +X sits at u = 0.25, longitude decreases left to right,
 texel ``(i, j)`` centred at ``((j + 0.5) / W, (i + 0.5) / H)``. Inverse:
 ``x = sin(pi v) sin(2 pi u)``, ``y = cos(pi v)``, ``z = -sin(pi v) cos(2 pi u)``.
 
-Bilinear lookup wraps in longitude. Above the first and below the last row it blends
-toward the pole value, the mean of that row, so the lookup is continuous *at* the pole
-(where longitude is undefined) and its gradients are finite there.
+Bilinear lookup wraps in longitude. Between the first row's centres and the pole it blends
+linearly toward the pole value, the mean of that row (likewise at the bottom), so the
+lookup is continuous *at* the pole (where longitude is undefined) and its gradients are
+finite there.
 Other systems' lat-long conventions are converted in :mod:`envmap_jax.maps.convert`.
 """
 
@@ -110,7 +111,11 @@ def lookup_latlong(
     bot = jnp.broadcast_to(img[-1:].mean(axis=1, keepdims=True), (1, w, c))
     flat = jnp.concatenate([top, img, bot], axis=0).reshape(-1, c)
     x = u * w - 0.5
-    y = v * h + 0.5  # row in the padded image
+    # Row coordinate in the padded image, whose first and last rows hold the pole values.
+    # The poles sit half a texel beyond the outer texel centres, so that half texel is
+    # stretched over a full padded row: the pole value is reached exactly at v = 0 and 1.
+    yr = v * h - 0.5
+    y = jnp.where(yr < 0.0, 1.0 + 2.0 * yr, jnp.where(yr > h - 1.0, h + 2.0 * (yr - (h - 1.0)), yr + 1.0))
     x0f = jnp.floor(x)
     y0f = jnp.clip(jnp.floor(y), 0.0, float(h))
     fx = (x - x0f)[..., None]

@@ -76,7 +76,9 @@ def angular_dir_to_ab(dirs: Float[Array, "... 3"]) -> tuple[Float[Array, "..."],
     theta = safe_atan2(rxy, r[..., 2])
     small = rxy < 1e-12
     k = jnp.where(small, 1.0 / jnp.pi, theta / (jnp.pi * jnp.where(small, 1.0, rxy)))
-    return k * r[..., 0], k * r[..., 1]
+    # Exactly at -Z the azimuth is undefined: put it on the rim point (1, 0).
+    a = jnp.where(small & (r[..., 2] < 0), 1.0, k * r[..., 0])
+    return a, k * r[..., 1]
 
 
 def pixel_ab(n: int, xp=np):
