@@ -1,0 +1,267 @@
+"""The ``envmap-jax`` command (DESIGN.md's stable contract).
+
+    envmap-jax info FILE [--json]
+    envmap-jax convert IN OUT --to {latlong,cube,faces,cross-h,cross-v,strip,angular,mirrorball}
+               [--size N] [--convention NAME] [--from-convention NAME] [--rotate YAW,PITCH,ROLL]
+    envmap-jax render ENV OUT --object {sphere,MESH_FILE} --material SPEC [--size W,H] [--spp N]
+               [--eye X,Y,Z] [--target X,Y,Z] [--up X,Y,Z] [--fov DEG | --orthographic]
+    envmap-jax irradiance ENV OUT [--method {auto,sh,exact}] [--order L] [--size N] [--sh-json F]
+    envmap-jax fit PHOTO [PHOTO ...] --out ENV [--size N|auto] [--sphere CX,CY,R|auto]
+               [--fov DEG | --orthographic] [--ball SPEC] [--report F]
+    envmap-jax demo [--out DIR]
+
+Every command exits with status 2 and one line on stderr for bad input, never writes a
+partial output file (outputs are written to a temporary name, then renamed) and never
+overwrites an input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+from .errors import EnvmapError, ImageWriteError
+
+
+class _UsageError(EnvmapError):
+    """A command-line value that cannot be parsed."""
+
+
+def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != n:
+        raise _UsageError(f"{what} must be {n} comma-separated numbers, got {text!r}")
+    return vals
+
+
+def _check_distinct(inputs: list[str], outputs: list[str]) -> None:
+    for out in outputs:
+        for inp in inputs:
+            if os.path.exists(inp) and os.path.exists(out) and os.path.samefile(inp, out):
+                raise ImageWriteError(f"output {out} is the input {inp}; refusing to overwrite an input")
+            if os.path.abspath(inp) == os.path.abspath(out):
+                raise ImageWriteError(f"output {out} is the input {inp}; refusing to overwrite an input")
+
+
+def _write_text_atomic(path: str, text: str) -> None:
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise ImageWriteError(f"cannot write {path}: folder {folder} does not exist")
+    tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except OSError as e:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise ImageWriteError(f"cannot write {path}: {e.strerror or e}") from None
+
+
+# ------------------------------------------------------------------------------ commands
+
+
+def _cmd_info(args) -> int:
+    from .io import envmap_info
+
+    info = envmap_info(args.file)
+    if args.json:
+        print(json.dumps(info, indent=2, default=str))
+        return 0
+    for key, val in info.items():
+        if isinstance(val, float):
+            val = f"{val:.6g}"
+        elif isinstance(val, (list, tuple)) and val and isinstance(val[0], float):
+            val = ", ".join(f"{v:.6g}" for v in val)
+        print(f"{key:>16}: {val}")
+    return 0
+
+
+def _cmd_convert(args) -> int:
+    from .io import read_envmap, write_envmap
+    from .maps import rotate_env
+
+    _check_distinct([args.input], [args.output])
+    # --convention names the convention of the lat-long side: the output when writing
+    # lat-long, otherwise the input (it only affects lat-long files).
+    to_latlong = args.to == "latlong"
+    in_conv = args.from_convention or (args.convention if args.convention and not to_latlong else "openexr")
+    out_conv = (args.convention or "openexr") if to_latlong else "openexr"
+    env = read_envmap(args.input, convention=in_conv)
+    if args.rotate:
+        yaw, pitch, roll = _floats(args.rotate, 3, "--rotate")
+        env = rotate_env(env, yaw=yaw, pitch=pitch, roll=roll)
+    layout = {"cube": "cube"}.get(args.to, args.to)
+    write_envmap(args.output, env, layout=layout, size=args.size, protect=[args.input], convention=out_conv)
+    print(f"wrote {args.output} ({args.to})")
+    return 0
+
+
+def _cmd_render(args) -> int:
+    from .io import read_envmap
+    from .render import render_cli
+
+    _check_distinct([args.env] + ([args.object] if args.object != "sphere" else []), [args.output])
+    size = tuple(int(v) for v in _floats(args.size, 2, "--size"))
+    env = read_envmap(args.env)
+    render_cli(
+        env,
+        args.output,
+        obj=args.object,
+        material=args.material,
+        width=size[0],
+        height=size[1],
+        spp=args.spp,
+        eye=_floats(args.eye, 3, "--eye"),
+        target=_floats(args.target, 3, "--target"),
+        up=_floats(args.up, 3, "--up"),
+        fov=None if args.orthographic else args.fov,
+        protect=[args.env],
+    )
+    print(f"wrote {args.output}")
+    return 0
+
+
+def _cmd_irradiance(args) -> int:
+    from .io import read_envmap, write_envmap
+    from .lighting import irradiance_cli
+
+    outs = [args.output] + ([args.sh_json] if args.sh_json else [])
+    _check_distinct([args.env], outs)
+    env = read_envmap(args.env)
+    cube, report = irradiance_cli(env, method=args.method, order=args.order, size=args.size)
+    write_envmap(args.output, cube, protect=[args.env])
+    if args.sh_json:
+        _write_text_atomic(args.sh_json, json.dumps(report, indent=2))
+    choice = report.get("choice", report.get("method"))
+    print(f"wrote {args.output} (method {args.method}; {choice})")
+    return 0
+
+
+def _cmd_fit(args) -> int:
+    from .inverse import fit_cli
+
+    outs = [args.out] + ([args.report] if args.report else [])
+    _check_distinct(list(args.photos), outs)
+    sphere = None if args.sphere == "auto" else _floats(args.sphere, 3, "--sphere")
+    size = None if args.size == "auto" else int(args.size)
+    report = fit_cli(
+        args.photos,
+        out=args.out,
+        size=size,
+        sphere=sphere,
+        fov=None if args.orthographic else args.fov,
+        ball=args.ball,
+        report_path=args.report,
+    )
+    print(f"wrote {args.out}: {report.get('summary', '')}")
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    run_demo(args.out)
+    return 0
+
+
+# ------------------------------------------------------------------------------ parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="envmap-jax", description="Differentiable environment lighting in JAX.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("info", help="format, layout, size and radiance statistics of a map")
+    s.add_argument("file")
+    s.add_argument("--json", action="store_true", help="print JSON")
+    s.set_defaults(func=_cmd_info)
+
+    s = sub.add_parser("convert", help="convert between layouts, conventions and orientations")
+    s.add_argument("input")
+    s.add_argument("output")
+    s.add_argument("--to", required=True, choices=["latlong", "cube", "faces", "cross-h", "cross-v", "strip", "angular", "mirrorball"])
+    s.add_argument("--size", type=int, default=None, help="lat-long height, cube face size or probe width")
+    s.add_argument("--convention", default=None,
+                   help="lat-long convention of the output when --to latlong, else of a lat-long input "
+                        "(openexr = mitsuba, skylibs = nvdiffrec = usc, threejs, blender, py360convert)")
+    s.add_argument("--from-convention", default=None, help="lat-long convention of the input")
+    s.add_argument("--rotate", default=None, metavar="YAW,PITCH,ROLL", help="rotate the map (degrees)")
+    s.set_defaults(func=_cmd_convert)
+
+    s = sub.add_parser("render", help="render a sphere or a mesh under a map")
+    s.add_argument("env")
+    s.add_argument("output")
+    s.add_argument("--object", required=True, help="'sphere' or a mesh file (OBJ, PLY, STL, GLB)")
+    s.add_argument("--material", required=True, help="mirror, chrome, conductor:gold, ggx:0.2, diffuse:0.8, plastic:0.5,0.1, ...")
+    s.add_argument("--size", default="512,512", metavar="W,H")
+    s.add_argument("--spp", type=int, default=4)
+    s.add_argument("--eye", default="0,0,4")
+    s.add_argument("--target", default="0,0,0")
+    s.add_argument("--up", default="0,1,0")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--fov", type=float, default=30.0, help="vertical field of view in degrees")
+    g.add_argument("--orthographic", action="store_true")
+    s.set_defaults(func=_cmd_render)
+
+    s = sub.add_parser("irradiance", help="diffuse irradiance map (and SH coefficients)")
+    s.add_argument("env")
+    s.add_argument("output")
+    s.add_argument("--method", default="auto", choices=["auto", "sh", "exact"])
+    s.add_argument("--order", type=int, default=None)
+    s.add_argument("--size", type=int, default=32)
+    s.add_argument("--sh-json", default=None, metavar="F")
+    s.set_defaults(func=_cmd_irradiance)
+
+    s = sub.add_parser("fit", help="recover an HDR map from photos of a shiny sphere")
+    s.add_argument("photos", nargs="+")
+    s.add_argument("--out", required=True)
+    s.add_argument("--size", default="auto")
+    s.add_argument("--sphere", default="auto", metavar="CX,CY,R")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--fov", type=float, default=None, help="the photo's vertical field of view in degrees")
+    g.add_argument("--orthographic", action="store_true")
+    s.add_argument("--ball", default="chrome")
+    s.add_argument("--report", default=None, metavar="F")
+    s.set_defaults(func=_cmd_fit)
+
+    s = sub.add_parser("demo", help="the whole pipeline on the built-in procedural scene")
+    s.add_argument("--out", default="demo_out")
+    s.set_defaults(func=_cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    t0 = time.perf_counter()
+    try:
+        code = args.func(args)
+    except (EnvmapError, ValueError, FileNotFoundError) as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        print(f"envmap-jax {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:  # output piped into `head` and friends
+        return 0
+    except KeyboardInterrupt:
+        print(f"envmap-jax {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 - one line, not a JAX traceback, for the user
+        if os.environ.get("ENVMAP_JAX_DEBUG"):
+            raise
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        print(f"envmap-jax {args.command}: internal error ({type(e).__name__}: {msg}); "
+              "set ENVMAP_JAX_DEBUG=1 for the traceback", file=sys.stderr)
+        return 1
+    if os.environ.get("ENVMAP_JAX_VERBOSE"):
+        print(f"({time.perf_counter() - t0:.2f} s)", file=sys.stderr)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

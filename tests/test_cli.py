@@ -1,0 +1,121 @@
+"""The command line: real runs of `envmap-jax` in a subprocess, outputs checked by reading them back."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import envmap_jax as E
+from envmap_jax.io import read_envmap, write_envmap
+
+CLI = [sys.executable, "-m", "envmap_jax.cli"]
+
+
+def run(*args, cwd):
+    return subprocess.run(CLI + [str(a) for a in args], cwd=cwd, capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture
+def sky(tmp_path):
+    path = tmp_path / "sky.exr"
+    write_envmap(path, E.procedural_sky(16, "latlong"))
+    return path
+
+
+def test_info_text_and_json(sky, tmp_path):
+    r = run("info", sky, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "latlong" in r.stdout
+    r = run("info", sky, "--json", cwd=tmp_path)
+    info = json.loads(r.stdout)
+    assert info["layout"] == "latlong" and info["width"] == 32 and info["height"] == 16
+    assert info["nonfinite"] == 0
+    img = np.asarray(read_envmap(sky).image)
+    np.testing.assert_allclose(info["max"], img.reshape(-1, 3).max(0), rtol=1e-3)
+
+
+@pytest.mark.parametrize("to,ext", [("cube", "exr"), ("cross-h", "hdr"), ("cross-v", "exr"), ("strip", "exr"),
+                                     ("mirrorball", "exr"), ("angular", "exr"), ("latlong", "hdr")])
+def test_convert_layouts_read_back(sky, tmp_path, to, ext):
+    out = tmp_path / f"out_{to}.{ext}"
+    size = 48 if to in ("mirrorball", "angular") else 8
+    r = run("convert", sky, out, "--to", to, "--size", size, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    layout = {"cube": "auto", "latlong": "auto"}.get(to, to)
+    env = read_envmap(out, layout=layout if to in ("mirrorball", "angular") else "auto")
+    src = read_envmap(sky)
+    # energy is preserved by every conversion (the probes lose the rim only a little)
+    from envmap_jax.maps.latlong import texel_solid_angles
+
+    w = np.asarray(texel_solid_angles(16))[..., None]
+    e_src = float(np.sum(np.asarray(E.to_latlong(src, 16).image) * w))
+    e_out = float(np.sum(np.asarray(E.to_latlong(env, 16).image) * w))
+    assert abs(e_out / e_src - 1) < (0.05 if to in ("mirrorball", "angular") else 0.02), (to, e_out, e_src)
+
+
+def test_convert_faces_and_rotation_and_convention(sky, tmp_path):
+    r = run("convert", sky, tmp_path / "f_{face}.exr", "--to", "faces", "--size", 8, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert sorted(os.listdir(tmp_path)) == sorted(["sky.exr"] + [f"f_{n}.exr" for n in ("px", "nx", "py", "ny", "pz", "nz")])
+    r = run("convert", sky, tmp_path / "rot.exr", "--to", "latlong", "--rotate", "180,0,0", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    r = run("convert", sky, tmp_path / "sky_usc.exr", "--to", "latlong", "--convention", "skylibs", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    rot = np.asarray(read_envmap(tmp_path / "rot.exr").image)
+    usc = np.asarray(read_envmap(tmp_path / "sky_usc.exr").image)
+    # A 180-degree yaw of our map is the skylibs (centre -Z) storage of it: the convention
+    # change is an exact column roll, the rotation a resampling (area means of the bilinear
+    # interpolant, which blurs the lamps a little). The sky itself only depends on y, so
+    # compare the radiance centroids, which the sun and lamps pull off the axis.
+    from envmap_jax.maps.latlong import texel_directions, texel_solid_angles
+
+    d = np.asarray(texel_directions(16)) * np.asarray(texel_solid_angles(16))[..., None]
+    centroid = lambda img: np.einsum("hwc,hwk->k", img, d)
+    plain = np.asarray(read_envmap(sky).image)
+    flip = np.array([-1.0, 1.0, -1.0])
+    for img in (rot, usc):
+        np.testing.assert_allclose(centroid(img), flip * centroid(plain), atol=2e-2 * np.abs(centroid(plain)).max())
+    assert np.abs(centroid(plain)[[0, 2]]).max() > 1.0  # the centroid is off-axis, so the check bites
+
+
+def test_bad_input_one_line_nonzero_and_no_output(sky, tmp_path):
+    cases = [
+        ("info", tmp_path / "missing.exr"),
+        ("convert", sky, sky, "--to", "latlong"),
+        ("convert", sky, tmp_path / "no_dir" / "x.exr", "--to", "cube"),
+        ("convert", sky, tmp_path / "x.exr", "--to", "latlong", "--rotate", "1,2"),
+        ("convert", sky, tmp_path / "x.exr", "--to", "latlong", "--convention", "unity"),
+    ]
+    (tmp_path / "corrupt.hdr").write_bytes(b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 8 +X 16\n\x02\x02")
+    cases.append(("info", tmp_path / "corrupt.hdr"))
+    before = sky.read_bytes()
+    for args in cases:
+        r = run(*args, cwd=tmp_path)
+        assert r.returncode == 2, (args, r.returncode, r.stderr)
+        lines = [l for l in r.stderr.splitlines() if l.strip() and not l.startswith("libpng")]
+        assert len(lines) == 1 and "error" in lines[0], (args, r.stderr)
+        assert "Traceback" not in r.stderr
+    assert sky.read_bytes() == before  # the input was never touched
+    assert not (tmp_path / "x.exr").exists()
+    assert not [p for p in os.listdir(tmp_path) if p.startswith(".")]  # no temporary left behind
+
+
+def test_nonfinite_input_is_refused(tmp_path):
+    img = np.ones((8, 16, 3), np.float32)
+    img[2, 3, 1] = np.nan
+    img[4, 5, 0] = np.inf
+    from envmap_jax.io import write_image
+
+    write_image(tmp_path / "nan.exr", img, nonfinite="replace")  # only to make the file...
+    import OpenImageIO as oiio
+
+    out = oiio.ImageOutput.create(str(tmp_path / "nan2.exr"))
+    out.open(str(tmp_path / "nan2.exr"), oiio.ImageSpec(16, 8, 3, "float"))
+    out.write_image(img)
+    out.close()
+    r = run("convert", tmp_path / "nan2.exr", tmp_path / "o.exr", "--to", "cube", cwd=tmp_path)
+    assert r.returncode == 2 and "2" in r.stderr and ("NaN" in r.stderr or "non-finite" in r.stderr.lower()), r.stderr
+    assert not (tmp_path / "o.exr").exists()
