@@ -76,3 +76,25 @@ def test_fibonacci_sphere_is_uniform():
     np.testing.assert_allclose(d.mean(axis=0), 0.0, atol=1e-3)
     # second moments of a uniform distribution are I/3
     np.testing.assert_allclose(d.T @ d / len(d), np.eye(3) / 3, atol=1e-3)
+
+
+def test_safe_atan2_matches_numpy_in_every_octant():
+    rng = np.random.default_rng(3)
+    y = np.concatenate([rng.normal(size=20000), [0.0, 0.0, 1.0, -1.0, 1.0, -1.0, 3.0, -2.0, 1e-30, 5.0]])
+    x = np.concatenate([rng.normal(size=20000), [1.0, -1.0, 0.0, 0.0, 1.0, -1.0, -3.0, 2.0, 1.0, -1e-30]])
+    got = np.asarray(S.safe_atan2(jnp.asarray(y, jnp.float32), jnp.asarray(x, jnp.float32)), np.float64)
+    ref = np.arctan2(y.astype(np.float32).astype(np.float64), x.astype(np.float32).astype(np.float64))
+    diff = np.abs(got - ref)
+    diff = np.minimum(diff, 2 * np.pi - diff)  # -pi and pi are the same angle
+    assert diff.max() < 3e-7, diff.max()
+    assert float(S.safe_atan2(jnp.float32(0.0), jnp.float32(0.0))) == 0.0
+    g = jax.grad(lambda v: S.safe_atan2(v[0], v[1]))(jnp.array([0.3, -0.8]))
+    # d atan2(y, x) = (x dy - y dx) / (x^2 + y^2)
+    np.testing.assert_allclose(np.asarray(g), np.array([-0.8, -0.3]) / 0.73, rtol=1e-5)
+
+
+def test_safe_atan2_gradient_on_the_diagonals():
+    # |x| = |y| is where octant reductions switch branches; the gradient must stay exact
+    for y, x in ((1.0, 1.0), (1.0, -1.0), (-0.7, -0.7), (0.5, -0.5)):
+        g = np.asarray(jax.grad(lambda v: S.safe_atan2(v[0], v[1]))(jnp.array([y, x])))
+        np.testing.assert_allclose(g, np.array([x, -y]) / (x * x + y * y), rtol=1e-5)

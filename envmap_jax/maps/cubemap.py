@@ -218,6 +218,12 @@ def padded_faces(faces: Float[Array, "6 S S C"]) -> Float[Array, "6 S+2 S+2 C"]:
 # Lookups
 
 
+def _gather(flat, idx):
+    """Rows ``flat[idx]`` for indices that are in range by construction (clipped upstream):
+    skipping XLA's bounds handling makes the gather measurably faster."""
+    return flat.at[idx].get(mode="promise_in_bounds")
+
+
 def _bilinear_flat(flat, face, s, t, size, offset):
     """Bilinear sample of padded, flattened faces of face size ``size`` (may be traced)."""
     p = size + 2
@@ -231,10 +237,10 @@ def _bilinear_flat(flat, face, s, t, size, offset):
     x0 = x0f.astype(jnp.int32)
     y0 = y0f.astype(jnp.int32)
     base = offset + (face * p + y0) * p + x0
-    v00 = flat[base]
-    v01 = flat[base + 1]
-    v10 = flat[base + p]
-    v11 = flat[base + p + 1]
+    v00 = _gather(flat, base)
+    v01 = _gather(flat, base + 1)
+    v10 = _gather(flat, base + p)
+    v11 = _gather(flat, base + p + 1)
     top = v00 + fx * (v01 - v00)
     bot = v10 + fx * (v11 - v10)
     return top + fy * (bot - top)

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .cubemap import _gather
 from .sphere import safe_atan2, safe_norm
 
 
@@ -124,8 +125,8 @@ def lookup_latlong(
     x1 = (x0 + 1) % w
     row0 = y0f.astype(jnp.int32) * w
     row1 = row0 + w
-    v00, v01 = flat[row0 + x0], flat[row0 + x1]
-    v10, v11 = flat[row1 + x0], flat[row1 + x1]
+    v00, v01 = _gather(flat, row0 + x0), _gather(flat, row0 + x1)
+    v10, v11 = _gather(flat, row1 + x0), _gather(flat, row1 + x1)
     a = v00 + fx * (v01 - v00)
     b = v10 + fx * (v11 - v10)
     return a + fy * (b - a)
