@@ -7,7 +7,7 @@ For each case it evaluates the function and its gradient (w.r.t. the map and w.r
 directions or material parameter) in float32, counts NaN/Inf, and compares the float32
 value with the same computation in float64 (jax x64) as the reference: the largest
 relative error over the case's inputs. Prints a markdown table; writes
-results/stability.json.
+notebooks/results/stability.json.
 """
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ def _check(name, f, args, argnums=(0,)):
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default="results")
+    ap.add_argument("--out", default="notebooks/results")
     a = ap.parse_args()
     t0 = time.perf_counter()
     size = 8 if a.quick else 32
