@@ -248,3 +248,16 @@ def test_jit_and_vmap():
     ref = C.lookup_cube(cube, d)
     np.testing.assert_allclose(jax.jit(C.lookup_cube)(cube, d), ref, atol=1e-6)
     np.testing.assert_allclose(jax.vmap(lambda x: C.lookup_cube(cube, x))(d), ref, atol=1e-6)
+
+
+def test_forward_mode_jvp_matches_reverse_mode():
+    cube = _random_cube(8, seed=13)
+    d = C.face_st_to_dir(jnp.array([1, 4]), jnp.array([3, 5]) / 8.0, jnp.array([2, 6]) / 8.0)
+    td = jnp.asarray(np.random.default_rng(14).normal(size=d.shape), jnp.float32)
+    tf = jnp.asarray(np.random.default_rng(15).normal(size=cube.faces.shape), jnp.float32)
+    f = lambda faces, dirs: C.lookup_cube(CubeMap(faces), dirs)
+    _, jv = jax.jvp(f, (cube.faces, d), (tf, td))
+    _, vjp = jax.vjp(f, cube.faces, d)
+    w = jnp.ones_like(jv)
+    gf, gd = vjp(w)
+    np.testing.assert_allclose(float(jnp.sum(jv)), float(jnp.vdot(gf, tf) + jnp.vdot(gd, td)), rtol=1e-4)

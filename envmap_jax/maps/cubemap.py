@@ -36,6 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from .sphere import _sum_last
+
 FACE_NAMES = ("+X", "-X", "+Y", "-Y", "+Z", "-Z")
 
 
@@ -224,6 +226,20 @@ def _gather(flat, idx):
     return flat.at[idx].get(mode="promise_in_bounds")
 
 
+def bilinear4(flat, i00, i01, i10, i11, fx, fy):
+    """Bilinear blend of four rows of ``flat`` (T, C): ``lerp(lerp(v00, v01, fx), lerp(v10, v11, fx), fy)``.
+
+    The building block of every lookup; plain JAX, so it has forward- and reverse-mode
+    derivatives in the map and in (fx, fy).
+    """
+    v00, v01 = _gather(flat, i00), _gather(flat, i01)
+    v10, v11 = _gather(flat, i10), _gather(flat, i11)
+    wx, wy = fx[..., None], fy[..., None]
+    top = v00 + wx * (v01 - v00)
+    bot = v10 + wx * (v11 - v10)
+    return top + wy * (bot - top)
+
+
 def _bilinear_flat(flat, face, s, t, size, offset):
     """Bilinear sample of padded, flattened faces of face size ``size`` (may be traced)."""
     p = size + 2
@@ -232,18 +248,12 @@ def _bilinear_flat(flat, face, s, t, size, offset):
     y = t * sizef + 0.5
     x0f = jnp.clip(jnp.floor(x), 0.0, sizef)
     y0f = jnp.clip(jnp.floor(y), 0.0, sizef)
-    fx = jnp.clip(x - x0f, 0.0, 1.0)[..., None]
-    fy = jnp.clip(y - y0f, 0.0, 1.0)[..., None]
+    fx = jnp.clip(x - x0f, 0.0, 1.0)
+    fy = jnp.clip(y - y0f, 0.0, 1.0)
     x0 = x0f.astype(jnp.int32)
     y0 = y0f.astype(jnp.int32)
     base = offset + (face * p + y0) * p + x0
-    v00 = _gather(flat, base)
-    v01 = _gather(flat, base + 1)
-    v10 = _gather(flat, base + p)
-    v11 = _gather(flat, base + p + 1)
-    top = v00 + fx * (v01 - v00)
-    bot = v10 + fx * (v11 - v10)
-    return top + fy * (bot - top)
+    return bilinear4(flat, base, base + 1, base + p, base + p + 1, fx, fy)
 
 
 def lookup_cube(

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .cubemap import _gather
+from .cubemap import bilinear4
 from .sphere import safe_atan2, safe_norm
 
 
@@ -119,14 +119,10 @@ def lookup_latlong(
     y = jnp.where(yr < 0.0, 1.0 + 2.0 * yr, jnp.where(yr > h - 1.0, h + 2.0 * (yr - (h - 1.0)), yr + 1.0))
     x0f = jnp.floor(x)
     y0f = jnp.clip(jnp.floor(y), 0.0, float(h))
-    fx = (x - x0f)[..., None]
-    fy = jnp.clip(y - y0f, 0.0, 1.0)[..., None]
+    fx = x - x0f
+    fy = jnp.clip(y - y0f, 0.0, 1.0)
     x0 = x0f.astype(jnp.int32) % w
     x1 = (x0 + 1) % w
     row0 = y0f.astype(jnp.int32) * w
     row1 = row0 + w
-    v00, v01 = _gather(flat, row0 + x0), _gather(flat, row0 + x1)
-    v10, v11 = _gather(flat, row1 + x0), _gather(flat, row1 + x1)
-    a = v00 + fx * (v01 - v00)
-    b = v10 + fx * (v11 - v10)
-    return a + fy * (b - a)
+    return bilinear4(flat, row0 + x0, row0 + x1, row1 + x0, row1 + x1, fx, fy)

@@ -19,14 +19,26 @@ from jaxtyping import Array, Float
 _TINY = 1e-30
 
 
+def _sum_last(x: Float[Array, "... d"]) -> Float[Array, "..."]:
+    """Sum over a short last axis as explicit adds: XLA's CPU reduction kernels over a
+    size-3 axis are several times slower than the adds (and slow the gradients too)."""
+    d = x.shape[-1]
+    if d > 8:
+        return jnp.sum(x, axis=-1)
+    out = x[..., 0]
+    for k in range(1, d):
+        out = out + x[..., k]
+    return out
+
+
 def dot(a: Float[Array, "... 3"], b: Float[Array, "... 3"]) -> Float[Array, "..."]:
     """Euclidean inner product over the last axis."""
-    return jnp.sum(a * b, axis=-1)
+    return _sum_last(a * b)
 
 
 def safe_norm(v: Float[Array, "... d"], axis: int = -1) -> Float[Array, "..."]:
     """``|v|`` with a zero (not NaN) gradient at ``v = 0``."""
-    sq = jnp.sum(v * v, axis=axis)
+    sq = _sum_last(jnp.moveaxis(v * v, axis, -1))
     pos = sq > _TINY
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
@@ -45,7 +57,7 @@ def safe_normalize(
     Inputs need not be unit length. Values and gradients are finite for all inputs.
     """
     v = jnp.asarray(v)
-    sq = jnp.sum(v * v, axis=-1, keepdims=True)
+    sq = _sum_last(v * v)[..., None]
     pos = sq > _TINY
     inv = jax.lax.rsqrt(jnp.where(pos, sq, 1.0))
     fb = jnp.asarray(fallback, dtype=v.dtype)
@@ -135,7 +147,8 @@ def rotation_matrix(yaw: float, pitch: float = 0.0, roll: float = 0.0, degrees: 
 
 def rotate(r: Float[Array, "3 3"], dirs: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
     """Apply ``R`` to each direction: ``R @ w``."""
-    return jnp.einsum("ij,...j->...i", r, dirs)
+    r = jnp.asarray(r, dirs.dtype)
+    return jnp.stack([_sum_last(r[i] * dirs) for i in range(3)], axis=-1)
 
 
 def fibonacci_sphere(n: int) -> np.ndarray:
