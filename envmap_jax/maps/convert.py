@@ -68,11 +68,43 @@ def _block_mean(vals, weights, k):
     return v / w[..., None]
 
 
-@functools.partial(jax.jit, static_argnames="k")
-def _resample_block(env, rotation, dirs, weights, k):
-    """Block means of ``L_env(R^T w)`` over fine texels ``dirs`` (A*k, B*k, 3) with ``weights``."""
-    vals = lookup(env, rotate(rotation.T, dirs))
-    return _block_mean(vals, weights, k)
+def _cube_face_samples(face: int, fine: int, dtype=jnp.float32):
+    """Fine texel directions (fine, fine, 3), unnormalised, and their relative solid angles.
+
+    Built inside the jitted resampler (no host-to-device copy of big tables). The weight
+    ``(1 + sc^2 + tc^2)^(-3/2)`` is dOmega/dA at the fine texel centre (midpoint rule; only
+    ratios within a block matter, and they are exact to O(1/fine^2))."""
+    c = (jnp.arange(fine, dtype=dtype) + 0.5) / fine * 2.0 - 1.0
+    tc, sc = jnp.meshgrid(c, c, indexing="ij")
+    one = jnp.ones_like(sc)
+    p = ((one, -tc, -sc), (-one, -tc, sc), (sc, one, tc), (sc, -one, -tc), (sc, -tc, one), (-sc, -tc, -one))[face]
+    w = (1.0 + sc * sc + tc * tc) ** -1.5
+    return jnp.stack(p, axis=-1), w
+
+
+@functools.partial(jax.jit, static_argnames=("size", "k"))
+def _to_cube_jit(env, rotation, size, k):
+    faces = []
+    for f in range(6):
+        d, w = _cube_face_samples(f, size * k)
+        faces.append(_block_mean(lookup(env, rotate(rotation.T, d)), w, k))
+    return jnp.stack(faces, axis=0)
+
+
+@functools.partial(jax.jit, static_argnames=("height", "width", "k", "rows_per_block"))
+def _to_latlong_jit(env, rotation, height, width, k, rows_per_block):
+    fw = width * k
+    u = (jnp.arange(fw, dtype=jnp.float32) + 0.5) / fw
+    blocks = []
+    for r0 in range(0, height, rows_per_block):
+        r1 = min(height, r0 + rows_per_block)
+        v = (jnp.arange(r0 * k, r1 * k, dtype=jnp.float32) + 0.5) / (height * k)
+        vv, uu = jnp.meshgrid(v, u, indexing="ij")
+        d = _ll.uv_to_dir(uu, vv)
+        # a lat-long texel's solid angle is exactly proportional to sin(theta) at its centre
+        w = jnp.sin(jnp.pi * vv)
+        blocks.append(_block_mean(lookup(env, rotate(rotation.T, d)), w, k))
+    return jnp.concatenate(blocks, axis=0)
 
 
 def to_cube(env: EnvMap, size: int, supersample: int | None = None, rotation=None) -> CubeMap:
@@ -84,12 +116,7 @@ def to_cube(env: EnvMap, size: int, supersample: int | None = None, rotation=Non
     if size < 1:
         raise ValueError(f"cube face size must be positive, got {size}")
     k = supersample or _auto_supersample(env, (math.pi / 2.0) / size)
-    fine = size * k
-    dirs = _cube.texel_directions(fine)
-    weights = _cube.texel_solid_angles(fine)
-    r = _rotation_or_identity(rotation)
-    faces = [_resample_block(env, r, dirs[f], weights[f], k) for f in range(6)]  # bounded memory
-    return CubeMap(jnp.stack(faces, axis=0))
+    return CubeMap(_to_cube_jit(env, _rotation_or_identity(rotation), size, k))
 
 
 def to_latlong(
@@ -104,16 +131,8 @@ def to_latlong(
     if height < 1 or width < 1:
         raise ValueError(f"lat-long size must be positive, got {height}x{width}")
     k = supersample or _auto_supersample(env, math.pi / height)
-    fh, fw = height * k, width * k
-    dirs = _ll.texel_directions(fh, fw)
-    weights = _ll.texel_solid_angles(fh, fw)
-    rows_per_block = max(1, min(height, (1 << 22) // max(1, fw * k)))
-    r = _rotation_or_identity(rotation)
-    blocks = []
-    for r0 in range(0, height, rows_per_block):  # row blocks: bounded memory
-        r1 = min(height, r0 + rows_per_block)
-        blocks.append(_resample_block(env, r, dirs[r0 * k : r1 * k], weights[r0 * k : r1 * k], k))
-    return LatLong(jnp.concatenate(blocks, axis=0))
+    rows_per_block = max(1, min(height, (1 << 22) // max(1, width * k * k)))  # bounded memory
+    return LatLong(_to_latlong_jit(env, _rotation_or_identity(rotation), height, width, k, rows_per_block))
 
 
 def _probe_weights(kind: str, n: int) -> np.ndarray:
