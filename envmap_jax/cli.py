@@ -104,43 +104,50 @@ def _cmd_convert(args) -> int:
 
 
 def _cmd_render(args) -> int:
-    from .io import read_envmap
-    from .render import render_cli
+    from .render.render import render_to_file
 
     _check_distinct([args.env] + ([args.object] if args.object != "sphere" else []), [args.output])
-    size = tuple(int(v) for v in _floats(args.size, 2, "--size"))
-    env = read_envmap(args.env)
-    render_cli(
-        env,
+    summary = render_to_file(
+        args.env,
         args.output,
-        obj=args.object,
+        object=args.object,
         material=args.material,
-        width=size[0],
-        height=size[1],
+        size=args.size,
         spp=args.spp,
-        eye=_floats(args.eye, 3, "--eye"),
-        target=_floats(args.target, 3, "--target"),
-        up=_floats(args.up, 3, "--up"),
-        fov=None if args.orthographic else args.fov,
-        protect=[args.env],
+        eye=args.eye,
+        target=args.target,
+        up=args.up,
+        fov=args.fov,
+        orthographic=args.orthographic,
+        exposure=args.exposure,
+        method=args.method,
     )
-    print(f"wrote {args.output}")
+    extra = ", ".join(f"{k} {v}" for k, v in summary.items() if k in ("seconds", "coverage", "method"))
+    print(f"wrote {args.output}" + (f" ({extra})" if extra else ""))
     return 0
 
 
 def _cmd_irradiance(args) -> int:
     from .io import read_envmap, write_envmap
-    from .lighting import irradiance_cli
+    from .lighting.sh_export import irradiance_command, to_json
 
     outs = [args.output] + ([args.sh_json] if args.sh_json else [])
     _check_distinct([args.env], outs)
+    if args.size < 1:
+        raise _UsageError(f"--size must be a positive integer, got {args.size}")
+    if args.order is not None and args.order < 0:
+        raise _UsageError(f"--order must be >= 0, got {args.order}")
     env = read_envmap(args.env)
-    cube, report = irradiance_cli(env, method=args.method, order=args.order, size=args.size)
+    cube, report = irradiance_command(env, method=args.method, order=args.order, size=args.size)
     write_envmap(args.output, cube, protect=[args.env])
     if args.sh_json:
-        _write_text_atomic(args.sh_json, json.dumps(report, indent=2))
-    choice = report.get("choice", report.get("method"))
-    print(f"wrote {args.output} (method {args.method}; {choice})")
+        _write_text_atomic(args.sh_json, to_json(report))
+    if "family" in report:
+        choice = (f"{report['family']} model, {report['num_lights_total']} lights + SH order {report['order']}, "
+                  f"estimated mean/max error {100 * report['est_mean']:.2f}%/{100 * report['est_max']:.2f}%")
+    else:
+        choice = f"order {report.get('order', '')}".strip()
+    print(f"wrote {args.output} (method {args.method}: {choice})")
     return 0
 
 
@@ -208,6 +215,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = s.add_mutually_exclusive_group()
     g.add_argument("--fov", type=float, default=30.0, help="vertical field of view in degrees")
     g.add_argument("--orthographic", action="store_true")
+    s.add_argument("--exposure", type=float, default=0.0, help="stops, for .png/.jpg output")
+    s.add_argument("--method", default="fast", choices=["fast", "reference"],
+                   help="GGX shading: split-sum prefiltered map, or importance-sampled reference")
     s.set_defaults(func=_cmd_render)
 
     s = sub.add_parser("irradiance", help="diffuse irradiance map (and SH coefficients)")

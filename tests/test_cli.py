@@ -119,3 +119,34 @@ def test_nonfinite_input_is_refused(tmp_path):
     r = run("convert", tmp_path / "nan2.exr", tmp_path / "o.exr", "--to", "cube", cwd=tmp_path)
     assert r.returncode == 2 and "2" in r.stderr and ("NaN" in r.stderr or "non-finite" in r.stderr.lower()), r.stderr
     assert not (tmp_path / "o.exr").exists()
+
+
+def test_render_and_irradiance_commands(sky, tmp_path):
+    from envmap_jax.io import read_image
+    from envmap_jax.maps.latlong import texel_directions
+
+    d = np.asarray(texel_directions(16))
+    smooth = tmp_path / "smooth.exr"
+    write_envmap(smooth, E.LatLong(np.asarray(1.0 + 0.5 * d + 0.25 * d[..., ::-1] ** 2, np.float32)))
+    r = run("render", smooth, tmp_path / "ball.exr", "--object", "sphere", "--material", "mirror", "--size", "24,16",
+            "--spp", 4, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    img = read_image(tmp_path / "ball.exr")[0]
+    assert img.shape == (16, 24, 3) and np.isfinite(img).all()
+    # the four pixels around the image centre see the ball's centre, which reflects +Z back
+    import jax.numpy as jnp
+    from envmap_jax.maps.lookup import lookup
+
+    expected = np.asarray(lookup(read_envmap(smooth), jnp.array([0.0, 0.0, 1.0])))
+    np.testing.assert_allclose(img[7:9, 11:13].mean((0, 1)), expected, rtol=0.03)
+    r = run("render", sky, tmp_path / "x.png", "--object", "sphere", "--material", "velvet", cwd=tmp_path)
+    assert r.returncode == 2 and "velvet" in r.stderr and not (tmp_path / "x.png").exists()
+    r = run("irradiance", sky, tmp_path / "irr.exr", "--method", "sh", "--order", 2, "--size", 8,
+            "--sh-json", tmp_path / "sh.json", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    sh = json.loads((tmp_path / "sh.json").read_text())
+    assert "threejs" in json.dumps(sh) or "three" in json.dumps(sh).lower()
+    irr = read_envmap(tmp_path / "irr.exr")
+    assert isinstance(irr, E.CubeMap) and irr.size == 8
+    r = run("irradiance", sky, sky, cwd=tmp_path)
+    assert r.returncode == 2

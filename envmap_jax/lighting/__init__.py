@@ -1,3 +1,111 @@
-"""lighting stage (see DESIGN.md)."""
+"""lighting stage (see DESIGN.md): what a map does to a surface.
 
-__all__: list[str] = []
+- :mod:`.sh`: real spherical harmonics of any order (evaluation, projection, rotation, windows)
+- :mod:`.irradiance`: diffuse irradiance, methods "exact", "sh", "auto"; irradiance maps
+- :mod:`.lights`: environment <-> directional / disc lights (median cut)
+- :mod:`.specular`: GGX-prefiltered mip chains and the split-sum table
+- :mod:`.sh_export`: SH in three.js, Filament and glTF formats; the ``irradiance`` command's work
+"""
+
+from .irradiance import (
+    RH_CONSTANTS,
+    IrradianceModel,
+    clamped_cosine_kernel,
+    clamped_cosine_sh,
+    eval_irradiance_model,
+    eval_quadratic_form,
+    fit_irradiance_model,
+    grid_lights,
+    irradiance,
+    irradiance_auto,
+    irradiance_exact,
+    irradiance_map,
+    irradiance_quadratic_form,
+    irradiance_sh_coeffs,
+    sh_irradiance,
+)
+from .lights import (
+    Lights,
+    brightest_texel_lights,
+    extract_lights,
+    lights_from_regions,
+    lights_power,
+    luminance,
+    median_cut_regions,
+    shade_lights,
+)
+from .sh import (
+    apply_sh_window,
+    num_coeffs,
+    sh_band_window,
+    sh_eval,
+    sh_index,
+    sh_project,
+    sh_project_samples,
+    sh_reconstruct,
+    sh_rotate,
+    sh_rotation_matrix,
+    sh_window,
+)
+from .sh_export import export_sh, irradiance_command, sh_to_filament, sh_to_gltf, sh_to_threejs
+from .specular import (
+    PrefilteredCube,
+    ggx_split_sum,
+    prefilter_ggx,
+    roughness_to_lod,
+    split_sum_lookup,
+    split_sum_table,
+)
+
+__all__ = [
+    # sh
+    "num_coeffs",
+    "sh_index",
+    "sh_eval",
+    "sh_project",
+    "sh_project_samples",
+    "sh_reconstruct",
+    "sh_rotate",
+    "sh_rotation_matrix",
+    "sh_window",
+    "sh_band_window",
+    "apply_sh_window",
+    # irradiance
+    "RH_CONSTANTS",
+    "clamped_cosine_sh",
+    "clamped_cosine_kernel",
+    "irradiance_sh_coeffs",
+    "sh_irradiance",
+    "irradiance_quadratic_form",
+    "eval_quadratic_form",
+    "irradiance_exact",
+    "IrradianceModel",
+    "eval_irradiance_model",
+    "fit_irradiance_model",
+    "irradiance_auto",
+    "irradiance",
+    "irradiance_map",
+    "grid_lights",
+    # lights
+    "Lights",
+    "shade_lights",
+    "lights_power",
+    "extract_lights",
+    "brightest_texel_lights",
+    "median_cut_regions",
+    "lights_from_regions",
+    "luminance",
+    # specular
+    "PrefilteredCube",
+    "prefilter_ggx",
+    "roughness_to_lod",
+    "split_sum_table",
+    "split_sum_lookup",
+    "ggx_split_sum",
+    # export
+    "sh_to_threejs",
+    "sh_to_filament",
+    "sh_to_gltf",
+    "export_sh",
+    "irradiance_command",
+]

@@ -134,3 +134,362 @@ def conductor_preset(name: str) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
     except KeyError:
         raise KeyError(f"unknown conductor {name!r}; presets are {sorted(CONDUCTOR_PRESETS)}") from None
     return jnp.asarray(p["eta"], jnp.float32), jnp.asarray(p["k"], jnp.float32)
+
+
+# ======================================================================================
+# Shading of a G-buffer
+#
+# Notation: ``n`` unit shading normal, ``v`` unit direction from the surface to the eye,
+# ``l`` a direction light arrives from, ``h`` a microfacet normal, ``r = reflect(-v, n) =
+# 2 (n.v) n - v`` the mirror direction. ``L(w)`` is the map's radiance looking along ``w``.
+# Every ``shade_*`` function returns the outgoing radiance (..., C) at every G-buffer
+# entry (misses included, where it is meaningless; :func:`composite` masks them).
+
+import math as _math  # noqa: E402
+
+import jax as _jax  # noqa: E402
+import numpy as _np  # noqa: E402
+
+from ..maps.lookup import lookup as _lookup  # noqa: E402
+from ..maps.sphere import dot as _dot, frame as _frame, reflect as _reflect, safe_normalize as _safe_normalize  # noqa: E402
+
+
+def fresnel(material, cos: Float[Array, "..."]) -> Float[Array, "... 3"]:
+    """The material's Fresnel term at ``cos = v . h`` (h = n for smooth surfaces), times its tint."""
+    cos = jnp.asarray(cos)
+    if material.fresnel == "none":
+        f = jnp.ones(cos.shape + (3,), cos.dtype)
+    elif material.fresnel == "schlick":
+        f = fresnel_schlick(cos, material.f0)
+    elif material.fresnel == "dielectric":
+        f = fresnel_dielectric(jnp.clip(cos, 0.0, 1.0), material.eta)
+    elif material.fresnel == "conductor":
+        f = fresnel_conductor(cos, material.eta, material.k)
+    else:
+        raise ValueError(f"unknown Fresnel model {material.fresnel!r}")
+    return f * material.tint
+
+
+def mirror_direction(gbuf) -> Float[Array, "... 3"]:
+    """``r = reflect(-v, n) = 2 (n . v) n - v`` in world space."""
+    return _reflect(-gbuf.view, gbuf.normal)
+
+
+def _front(gbuf) -> Float[Array, "... 1"]:
+    # Mitsuba's BSDFs are one-sided: a shading normal facing away from the viewer (which
+    # smooth mesh normals can do near silhouettes) reflects nothing.
+    return (_dot(gbuf.normal, gbuf.view) > 0)[..., None].astype(gbuf.view.dtype)
+
+
+def shade_mirror(env, gbuf, material, filter: str = "bilinear") -> Float[Array, "... C"]:
+    """Smooth specular reflection: ``L_o = F(n . v) L(r)``, ``r = reflect(-v, n)``."""
+    r = mirror_direction(gbuf)
+    cos = jnp.clip(_dot(gbuf.normal, gbuf.view), 0.0, 1.0)
+    return fresnel(material, cos) * _lookup(env, r, filter) * _front(gbuf)
+
+
+# --------------------------------------------------------------------------------------
+# GGX microfacet model (Walter et al. 2007; Heitz 2014/2018), isotropic alpha.
+
+
+def ggx_ndf(cos_h: Float[Array, "..."], alpha) -> Float[Array, "..."]:
+    """GGX normal distribution ``D(h) = a^2 / (pi ((a^2 - 1) cos^2 + 1)^2)`` (0 below the surface)."""
+    a2 = jnp.asarray(alpha) ** 2
+    c2 = jnp.clip(cos_h, 0.0, 1.0) ** 2
+    den = _math.pi * ((a2 - 1.0) * c2 + 1.0) ** 2
+    ok = (cos_h > 0) & (den > 1e-30)
+    return jnp.where(ok, a2 / jnp.where(ok, den, 1.0), 0.0)
+
+
+def smith_g1(cos: Float[Array, "..."], alpha) -> Float[Array, "..."]:
+    """Smith masking of GGX, ``G1 = 2 c / (c + sqrt(a^2 + (1 - a^2) c^2))`` for ``c = n . w > 0`` (else 0)."""
+    a2 = jnp.asarray(alpha) ** 2
+    c = jnp.clip(cos, 0.0, 1.0)
+    root = safe_sqrt(a2 + (1.0 - a2) * c * c)
+    den = c + root
+    ok = (cos > 0) & (den > 1e-12)  # double where: no 0/0 in the unused branch's gradient
+    return jnp.where(ok, 2.0 * c / jnp.where(ok, den, 1.0), 0.0)
+
+
+def sample_ggx_vndf(v_local: Float[Array, "... 3"], alpha, u: Float[Array, "... 2"]) -> Float[Array, "... 3"]:
+    """A microfacet normal drawn from GGX's distribution of visible normals (Heitz 2018).
+
+    ``v_local``: the view direction in the local frame (normal = +Z), ``u`` uniform in
+    [0, 1)^2. The density of ``h`` is ``G1(v) max(0, v.h) D(h) / (n . v)``. At ``alpha = 0``
+    it returns +Z exactly, so the GGX paths reduce to the mirror.
+    """
+    alpha = jnp.asarray(alpha)
+    vh = _safe_normalize(jnp.stack([alpha * v_local[..., 0], alpha * v_local[..., 1], v_local[..., 2]], -1))
+    lensq = vh[..., 0] ** 2 + vh[..., 1] ** 2
+    has = lensq > 1e-20
+    inv = jnp.where(has, _jax.lax.rsqrt(jnp.where(has, lensq, 1.0)), 0.0)
+    t1 = jnp.where(has[..., None], jnp.stack([-vh[..., 1] * inv, vh[..., 0] * inv, jnp.zeros_like(inv)], -1),
+                   jnp.array([1.0, 0.0, 0.0], vh.dtype))
+    t2 = jnp.cross(vh, t1)
+    rad = safe_sqrt(u[..., 0])
+    phi = 2.0 * _math.pi * u[..., 1]
+    p1 = rad * jnp.cos(phi)
+    p2 = rad * jnp.sin(phi)
+    s = 0.5 * (1.0 + vh[..., 2])
+    p2 = (1.0 - s) * safe_sqrt(1.0 - p1 * p1) + s * p2
+    p3 = safe_sqrt(1.0 - p1 * p1 - p2 * p2)
+    nh = p1[..., None] * t1 + p2[..., None] * t2 + p3[..., None] * vh
+    return _safe_normalize(jnp.stack([alpha * nh[..., 0], alpha * nh[..., 1], jnp.maximum(nh[..., 2], 0.0)], -1))
+
+
+def hammersley(n: int) -> _np.ndarray:
+    """``n`` points of the 2-D Hammersley set ``((k + 1/2) / n, radical_inverse_2(k))``."""
+    from .camera import _radical_inverse_base2
+
+    k = _np.arange(n)
+    return _np.stack([(k + 0.5) / n, _radical_inverse_base2(k)], axis=-1)
+
+
+def shade_ggx_reference(
+    env,
+    gbuf,
+    material,
+    num_samples: int = 256,
+    key: _jax.Array | None = None,
+    chunk: int = 32,
+    filter: str = "bilinear",
+) -> Float[Array, "... C"]:
+    """Reference GGX reflection by importance sampling the visible normals against the map.
+
+    GGX ``alpha = roughness^2`` (``roughness`` is the perceptual roughness, as in the
+    lighting stage and Karis 2013; Mitsuba's ``alpha`` is our ``roughness**2``).
+    ``L_o = int f(v, l) L(l) (n . l) dl`` with ``f = F(v.h) D(h) G1(v) G1(l) / (4 (n.v)(n.l))``
+    (Smith separable masking, as Mitsuba 3's ``roughconductor``). Drawing ``h`` from the
+    visible-normal density and ``l = reflect(-v, h)`` (pdf ``D_v(h) / (4 v.h)``) gives the
+    estimator ``F(v.h) G1(l) L(l)``, averaged over ``num_samples`` Hammersley points
+    Cranley-Patterson rotated per shading point (by ``key``, default a fixed key), in
+    chunks of ``chunk`` samples to bound memory. Differentiable in the map, roughness and
+    Fresnel parameters (the samples are reparameterised).
+    """
+    n, v = gbuf.normal, gbuf.view
+    t, b = _frame(n)
+    v_local = jnp.stack([_dot(v, t), _dot(v, b), _dot(v, n)], -1)
+    batch = n.shape[:-1]
+    chunk = max(1, min(chunk, num_samples))
+    num_chunks = -(-num_samples // chunk)
+    total = num_chunks * chunk
+    base = jnp.asarray(hammersley(total), n.dtype).reshape(num_chunks, chunk, 2)
+    key = _jax.random.PRNGKey(0) if key is None else key
+    shift = _jax.random.uniform(key, batch + (1, 2), n.dtype)
+    alpha = material.roughness * material.roughness  # perceptual roughness -> GGX alpha
+
+    def body(acc, pts):
+        u = jnp.mod(pts + shift, 1.0)  # (..., chunk, 2)
+        vl = v_local[..., None, :]
+        h = sample_ggx_vndf(vl, alpha, u)
+        vdoth = _dot(vl, h)
+        l_local = 2.0 * vdoth[..., None] * h - vl
+        weight = fresnel(material, vdoth) * smith_g1(l_local[..., 2], alpha)[..., None]
+        l_world = (l_local[..., 0:1] * t[..., None, :] + l_local[..., 1:2] * b[..., None, :]
+                   + l_local[..., 2:3] * n[..., None, :])
+        radiance = _lookup(env, l_world, filter)
+        return acc + jnp.sum(weight * radiance, axis=-2), None
+
+    chans = _lookup(env, n[..., :1, :], filter).shape[-1]
+    acc0 = jnp.zeros(batch + (chans,), n.dtype)
+    acc, _ = _jax.lax.scan(body, acc0, base)
+    return acc / total * _front(gbuf)
+
+
+def _to_cube(env, size: int | None = None):
+    """``env`` as a CubeMap (a LatLong of height H becomes faces of the power of two >= H/2)."""
+    from ..maps.cubemap import CubeMap
+
+    if isinstance(env, CubeMap):
+        return env
+    from ..maps.convert import to_cube
+
+    if size is None:
+        h = getattr(env, "height", 128)
+        size = max(16, 1 << int(_np.ceil(_np.log2(max(h // 2, 1)))))
+    return to_cube(env, size)
+
+
+def prefilter_for_split_sum(env, size: int | None = None, **kwargs):
+    """The GGX-prefiltered mip chain (``envmap_jax.lighting.specular.prefilter_ggx``) of ``env``.
+
+    Compute it once per map and pass it to :func:`shade_ggx_split_sum` (or ``render``) as
+    ``prefiltered``; it is linear in the map, so gradients flow through it.
+    """
+    from ..lighting.specular import prefilter_ggx
+
+    return prefilter_ggx(_to_cube(env, size), **kwargs)
+
+
+def shade_ggx_split_sum(env, gbuf, material, prefiltered=None, table=None, table_size: int = 32) -> Float[Array, "... C"]:
+    """Fast GGX reflection with the split-sum approximation (Karis 2013), by the lighting stage.
+
+    ``L_o ~= Lpre(r, roughness) (F0 A(n.v, roughness) + B(n.v, roughness))``: ``Lpre`` the
+    GGX-prefiltered map along ``r = reflect(-v, n)``, ``(A, B)`` the split-sum table
+    (``envmap_jax.lighting.specular.ggx_split_sum``). ``F0`` is the material's Fresnel at
+    normal incidence (the exact conductor/dielectric value; 1 for F = 1).
+    """
+    from ..lighting import specular as _spec
+
+    if prefiltered is None:
+        prefiltered = prefilter_for_split_sum(env)
+    if table is None:
+        table = _spec.split_sum_table(table_size)
+    f0 = fresnel(material, jnp.ones(gbuf.normal.shape[:-1], gbuf.normal.dtype))
+    spec = _spec.ggx_split_sum(prefiltered, table, gbuf.normal, gbuf.view, material.roughness, f0)
+    return spec * _front(gbuf)
+
+
+# --------------------------------------------------------------------------------------
+# Diffuse
+
+
+def _texels(env):
+    """Texel directions (T, 3), solid angles (T,), radiance (T, C) of a CubeMap or LatLong."""
+    from ..maps import cubemap as _cm
+    from ..maps import latlong as _ll
+
+    if isinstance(env, _cm.CubeMap):
+        s = env.size
+        return (_cm.texel_directions(s).reshape(-1, 3), _cm.texel_solid_angles(s).reshape(-1),
+                env.faces.reshape(-1, env.channels))
+    if isinstance(env, _ll.LatLong):
+        h, w = env.height, env.width
+        return (_ll.texel_directions(h, w).reshape(-1, 3), _ll.texel_solid_angles(h, w).reshape(-1),
+                env.image.reshape(-1, env.channels))
+    raise TypeError(f"irradiance quadrature needs a CubeMap or LatLong, not {type(env).__name__}")
+
+
+def irradiance_quadrature(env, normals: Float[Array, "... 3"], chunk: int = 4096) -> Float[Array, "... C"]:
+    """Irradiance by summing every texel: ``E(n) = sum_t L_t max(0, n . w_t) Omega_t``.
+
+    Exact for the piecewise-constant map (up to the texel-centre cosine); the brute-force
+    reference for the diffuse path. Cost O(#normals x #texels), done in chunks of normals.
+    """
+    dirs, omega, rad = _texels(env)
+    weighted = rad * omega[:, None]
+    flat = normals.reshape(-1, 3)
+    p = flat.shape[0]
+    pad = (-p) % chunk
+    padded = jnp.concatenate([flat, jnp.zeros((pad, 3), flat.dtype)]).reshape(-1, chunk, 3)
+
+    def one(nb):
+        cosines = jnp.maximum(nb @ dirs.T, 0.0)
+        return cosines @ weighted
+
+    out = _jax.lax.map(one, padded).reshape(-1, rad.shape[-1])[:p]
+    return out.reshape(normals.shape[:-1] + (rad.shape[-1],))
+
+
+def irradiance_at(env, normals, method: str = "auto", order=None):
+    """``E(n) = int L(w) max(0, n . w) dw``: the lighting stage's ``irradiance`` when available.
+
+    ``method``: ``"auto"``/``"sh"``/``"exact"`` are passed to
+    ``envmap_jax.lighting.irradiance.irradiance``; ``"quadrature"`` is this module's
+    brute-force texel sum (also used for ``"auto"`` if the lighting stage is missing).
+    """
+    if method == "quadrature":
+        return irradiance_quadrature(env, normals)
+    try:
+        from ..lighting.irradiance import irradiance
+    except ImportError:
+        if method != "auto":
+            raise
+        return irradiance_quadrature(env, normals)
+    return irradiance(env, normals, method=method, order=order)
+
+
+def shade_diffuse(env, gbuf, material, irradiance_method: str = "auto", irradiance=None) -> Float[Array, "... C"]:
+    """Lambertian: ``L_o = albedo E(n) / pi`` (``irradiance`` may be passed precomputed)."""
+    e = irradiance_at(env, gbuf.normal, irradiance_method) if irradiance is None else irradiance
+    return material.albedo * e / _math.pi
+
+
+def shade_plastic(env, gbuf, material, method: str = "fast", irradiance_method: str = "auto",
+                  num_samples: int = 256, key=None, prefiltered=None, filter: str = "bilinear") -> Float[Array, "... C"]:
+    """Diffuse base under a dielectric coat (index ``eta``, GGX alpha ``roughness``).
+
+    ``L_o = S(v) + (1 - F_d(n . v)) albedo E(n) / pi``, with ``S`` the coat's specular
+    reflection (mirror for alpha = 0, else GGX with dielectric Fresnel) and ``F_d`` the exact
+    dielectric Fresnel: the light the coat does not reflect reaches the Lambertian base
+    (a single-scattering layering; inter-reflection inside the coat is neglected).
+    """
+    spec = _specular(env, gbuf, material, method, num_samples, key, prefiltered, filter)
+    cos = jnp.clip(_dot(gbuf.normal, gbuf.view), 0.0, 1.0)
+    trans = 1.0 - fresnel_dielectric(cos, material.eta)
+    return spec + trans * shade_diffuse(env, gbuf, material, irradiance_method)
+
+
+def _is_zero(x) -> bool:
+    try:
+        return bool(_np.all(_np.asarray(x) == 0))
+    except Exception:  # traced value: cannot decide, take the general path
+        return False
+
+
+def _specular(env, gbuf, material, method, num_samples, key, prefiltered, filter):
+    if method == "mirror" or (method in ("fast", "reference") and _is_zero(material.roughness)):
+        return shade_mirror(env, gbuf, material, filter)
+    if method == "reference":
+        return shade_ggx_reference(env, gbuf, material, num_samples, key, filter=filter)
+    if method == "fast":
+        return shade_ggx_split_sum(env, gbuf, material, prefiltered)
+    raise ValueError(f"unknown shading method {method!r}; use 'fast', 'reference' or 'mirror'")
+
+
+def shade(env, gbuf, material, method: str = "fast", irradiance_method: str = "auto",
+          num_samples: int = 256, key=None, prefiltered=None, filter: str = "bilinear") -> Float[Array, "... C"]:
+    """Outgoing radiance of the G-buffer's surface points under ``env``.
+
+    ``method``: ``"fast"`` (mirror lookups, split-sum GGX) or ``"reference"`` (GGX by
+    importance sampling, ``num_samples`` per point); smooth surfaces (alpha = 0) always
+    use the exact mirror lookup. ``irradiance_method`` picks the diffuse irradiance.
+    """
+    if material.kind == "diffuse":
+        return shade_diffuse(env, gbuf, material, irradiance_method)
+    if material.kind == "plastic":
+        return shade_plastic(env, gbuf, material, method, irradiance_method, num_samples, key, prefiltered, filter)
+    return _specular(env, gbuf, material, method, num_samples, key, prefiltered, filter)
+
+
+def background(env, gbuf, filter: str = "bilinear") -> Float[Array, "... C"]:
+    """The skybox: the map seen along each camera ray, ``L(-view)``."""
+    return _lookup(env, -gbuf.view, filter)
+
+
+def composite(radiance, gbuf, sky=None) -> Float[Array, "... C"]:
+    """``radiance`` where the mask is set, else ``sky`` (the skybox) or 0."""
+    other = jnp.zeros_like(radiance) if sky is None else sky
+    return jnp.where(gbuf.mask[..., None], radiance, other)
+
+
+# --------------------------------------------------------------------------------------
+# The seed's eye-space path
+
+
+def eye_space_reflection(
+    points_object: Float[Array, "... 3"],
+    normals_object: Float[Array, "... 3"],
+    model: Float[Array, "4 4"],
+    view: Float[Array, "4 4"],
+    orthographic: bool = False,
+) -> Float[Array, "... 3"]:
+    """World-space reflection vector computed as the seed's GLSL does, in eye space.
+
+    ``p_e = (V M p)_xyz``, ``n_e = normalize(((V M)^-1)^T n)`` (the normal matrix),
+    incident ``i = normalize(p_e)`` (perspective; ``-Z`` orthographic),
+    ``r_e = reflect(i, n_e)``, then back to the world with ``inverse(V) (r_e, 0)``. It
+    equals :func:`mirror_direction` of the world-space G-buffer (tested).
+    """
+    mv = view @ model
+    ph = jnp.concatenate([points_object, jnp.ones(points_object.shape[:-1] + (1,), points_object.dtype)], -1)
+    p_eye = jnp.einsum("ij,...j->...i", mv, ph)[..., :3]
+    normal_matrix = jnp.linalg.inv(mv)[:3, :3].T
+    n_eye = _safe_normalize(jnp.einsum("ij,...j->...i", normal_matrix, normals_object))
+    if orthographic:
+        incident = jnp.broadcast_to(jnp.array([0.0, 0.0, -1.0], p_eye.dtype), p_eye.shape)
+    else:
+        incident = _safe_normalize(p_eye)
+    r_eye = _reflect(incident, n_eye)
+    inv_view = jnp.linalg.inv(view)
+    return jnp.einsum("ij,...j->...i", inv_view[:3, :3], r_eye)

@@ -1,0 +1,104 @@
+"""``envmap-jax demo``: the whole pipeline on the built-in procedural scene.
+
+1. the procedural sky (a 1e5 sun, three lamps) written as lat-long EXR, OpenEXR cube and
+   a horizontal-cross HDR, each read back and checked;
+2. diffuse irradiance by the exact, SH (order 2) and auto methods, timed, with their
+   errors against the exact convolution; the auto model's choice;
+3. mirror, chrome, GGX and diffuse spheres rendered under the map (EXR + PNG);
+4. the inverse problem: a noisy, clipped 8-bit photo of a chrome ball is rendered, an
+   HDR map is fitted back from it, and the recovery errors are printed.
+
+Everything goes into ``out`` (default ``demo_out/``) with a ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import jax
+import numpy as np
+
+
+def _rel_errors(est, ref) -> tuple[float, float]:
+    est, ref = np.asarray(est, np.float64), np.asarray(ref, np.float64)
+    floor = 1e-2 * float(np.mean(ref))
+    rel = np.abs(est - ref) / np.maximum(ref, floor)
+    return float(rel.mean()), float(rel.max())
+
+
+def _timed(f, *args, **kw):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(f(*args, **kw))
+    return out, time.perf_counter() - t0
+
+
+def run_demo(out: str = "demo_out") -> dict:
+    from . import io
+    from .lighting import irradiance, irradiance_auto
+    from .maps import procedural_sky, to_cube
+    from .maps.cubemap import texel_directions
+    from .inverse import demo_fit
+    from .lighting import eval_irradiance_model
+    from .maps import CubeMap
+    from .render import render
+
+    os.makedirs(out, exist_ok=True)
+    summary: dict = {}
+    t_all = time.perf_counter()
+
+    print("1. procedural sky: a sun of radiance 1e5 (0.53 deg across) and three coloured lamps")
+    sky_ll = procedural_sky(128, "latlong")
+    sky = to_cube(sky_ll, 64)
+    layouts = {"sky_latlong.exr": ("latlong", sky_ll), "sky_cube.exr": ("cube", sky), "sky_cross.hdr": ("cross-h", sky)}
+    for name, (layout, env) in layouts.items():
+        path = os.path.join(out, name)
+        io.write_envmap(path, env, layout=layout)
+        back = io.read_envmap(path)
+        info = io.envmap_info(path)
+        print(f"   wrote {name:16s} layout {info['layout']:8s} max {max(info['max']):.4g}  read back as {type(back).__name__}")
+    summary["sky"] = {"files": list(layouts)}
+
+    print("2. diffuse irradiance E(n) = int L(w) max(0, n.w) dw at 6x16^2 normals")
+    normals = texel_directions(16).reshape(-1, 3)
+    ref, t_exact = _timed(irradiance, sky, normals, method="exact")
+    sh2, t_sh = _timed(irradiance, sky, normals, method="sh", order=2)
+    t0 = time.perf_counter()
+    model = irradiance_auto(sky)  # chooses lights and SH order for the map, then fits
+    auto_vals = jax.block_until_ready(eval_irradiance_model(model, normals))
+    t_auto = time.perf_counter() - t0
+    rows = {"exact": (ref, t_exact), "sh order 2": (sh2, t_sh), "auto": (auto_vals, t_auto)}
+    summary["irradiance"] = {}
+    print(f"   {'method':12s} {'time s':>8s} {'mean err':>9s} {'max err':>9s}")
+    for name, (vals, secs) in rows.items():
+        mean, mx = _rel_errors(vals, ref)
+        summary["irradiance"][name] = {"seconds": secs, "mean_rel_err": mean, "max_rel_err": mx}
+        print(f"   {name:12s} {secs:8.3f} {100 * mean:8.2f}% {100 * mx:8.2f}%")
+    describe = getattr(model, "describe", None)
+    choice = describe() if callable(describe) else str(model)
+    summary["irradiance"]["auto_choice"] = choice
+    print(f"   auto chose: {choice}")
+    e_map = CubeMap(eval_irradiance_model(model, texel_directions(32)))
+    io.write_envmap(os.path.join(out, "irradiance.exr"), e_map, layout="cube")
+
+    print("3. spheres under the map (256x256, 4 spp)")
+    summary["render"] = {}
+    for material in ("mirror", "chrome", "ggx:0.3", "diffuse:0.8"):
+        img, secs = _timed(render, sky, "sphere", material, None, 256, 256, 4)
+        stem = "sphere_" + material.replace(":", "_").replace(".", "p")
+        io.write_image(os.path.join(out, stem + ".exr"), np.asarray(img))
+        io.write_image(os.path.join(out, stem + ".png"), np.asarray(img), exposure=-1.0)
+        summary["render"][material] = {"seconds": secs, "file": stem + ".png"}
+        print(f"   {material:12s} {secs:6.2f} s  -> {stem}.png")
+
+    print("4. fit an HDR map from a noisy, clipped 8-bit photo of a chrome ball")
+    fit_summary = demo_fit(out)
+    summary["fit"] = fit_summary
+    summary["seconds"] = time.perf_counter() - t_all
+    tmp = os.path.join(out, ".summary.json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(summary, f, indent=2, default=str)
+    os.replace(tmp, os.path.join(out, "summary.json"))
+    print(f"done in {summary['seconds']:.1f} s; everything is in {out}/ (summary.json)")
+    return summary

@@ -1,0 +1,313 @@
+"""Glossy (GGX) prefiltering and the split-sum table (Karis 2013, "Real Shading in Unreal
+Engine 4"), computed in the library and differentiable with respect to the base map.
+
+Roughness convention (the same as Karis 2013 and Filament): a material's ``roughness``
+``r`` in [0, 1] is the *perceptual* roughness; the GGX parameter is ``alpha = r^2``:
+
+    D(h) = alpha^2 / (pi ((n . h)^2 (alpha^2 - 1) + 1)^2).
+
+So the renderer's ``ggx:0.2`` means ``r = 0.2``, ``alpha = 0.04``.
+
+Split sum: the specular radiance ``int L(l) f(l, v) (n . l) dl`` is approximated by
+
+    prefiltered(R, r) * (f0 * A(n.v, r) + B(n.v, r)),     R = reflect(-v, n) = 2 (n.v) n - v,
+
+with the usual ``n = v = R`` assumption for the prefiltered map:
+
+    prefiltered(R, r) = int L(l) D(h) max(n.l, 0) dl / int D(h) max(n.l, 0) dl,
+    n = v = R, h = normalize(R + l),
+
+estimated by GGX importance sampling of ``h`` (Hammersley points, the same for every
+texel) with filtered lookups (Krivanek & Colbert 2008: each sample reads the source mip
+whose texel solid angle matches the sample's, ``lod = 0.5 log2(Omega_s / Omega_p) + 1``).
+``A`` and ``B`` (scale and bias on f0) integrate the GGX BRDF with Schlick's Fresnel
+``F = f0 + (1 - f0)(1 - v.h)^5`` split into its f0 and constant parts:
+
+    A = int (1 - Fc) D G (n.l) / (4 (n.l)(n.v)) dl,  B = int Fc D G ... dl,  Fc = (1 - v.h)^5,
+
+with the height-correlated Smith G of GGX (Heitz 2014) by default (``geometry="smith"``),
+or Karis' Schlick-Smith ``k = alpha / 2`` (``geometry="schlick"``), which is what UE4's
+published LUT uses.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ..maps import cubemap as _cube
+from ..maps.cubemap import CubeMap, CubeMip, mipmap
+from ..maps.sphere import dot, frame, safe_normalize
+
+__all__ = [
+    "PrefilteredCube",
+    "prefilter_ggx",
+    "roughness_to_lod",
+    "split_sum_table",
+    "split_sum_lookup",
+    "ggx_split_sum",
+    "ggx_d",
+    "hammersley",
+]
+
+
+class PrefilteredCube(CubeMip):
+    """A ``CubeMip`` whose level ``k`` is the GGX-prefiltered map for ``roughness[k]``
+    (perceptual roughness, alpha = r^2). ``lookup_lod`` works on it directly."""
+
+    roughness: tuple[float, ...] = eqx.field(static=True)
+
+
+def ggx_d(cos_h: Float[Array, "..."], alpha: Float[Array, "..."] | float) -> Float[Array, "..."]:
+    """GGX / Trowbridge-Reitz normal distribution ``D(h)`` at ``cos_h = n . h``."""
+    a2 = jnp.asarray(alpha) ** 2
+    den = cos_h * cos_h * (a2 - 1.0) + 1.0
+    return a2 / (jnp.pi * den * den)
+
+
+@functools.lru_cache(maxsize=32)
+def hammersley(n: int) -> np.ndarray:
+    """``n`` Hammersley points ``(i / n + 1/(2n), radical_inverse_2(i))`` in [0, 1)^2, float64."""
+    i = np.arange(n, dtype=np.uint64)
+    bits = i.copy()
+    bits = ((bits << np.uint64(16)) | (bits >> np.uint64(16))) & np.uint64(0xFFFFFFFF)
+    bits = ((bits & np.uint64(0x55555555)) << np.uint64(1)) | ((bits & np.uint64(0xAAAAAAAA)) >> np.uint64(1))
+    bits = ((bits & np.uint64(0x33333333)) << np.uint64(2)) | ((bits & np.uint64(0xCCCCCCCC)) >> np.uint64(2))
+    bits = ((bits & np.uint64(0x0F0F0F0F)) << np.uint64(4)) | ((bits & np.uint64(0xF0F0F0F0)) >> np.uint64(4))
+    bits = ((bits & np.uint64(0x00FF00FF)) << np.uint64(8)) | ((bits & np.uint64(0xFF00FF00)) >> np.uint64(8))
+    u2 = bits.astype(np.float64) / 4294967296.0
+    u1 = (np.arange(n) + 0.5) / n
+    return np.stack([u1, u2], axis=-1)
+
+
+def _ggx_half_vectors(n: int, alpha: float) -> np.ndarray:
+    """Local-frame GGX-distributed half vectors (n, 3) (z = normal) from Hammersley points."""
+    u = hammersley(n)
+    a2 = alpha * alpha
+    cos_t = np.sqrt((1.0 - u[:, 0]) / (1.0 + (a2 - 1.0) * u[:, 0]))
+    sin_t = np.sqrt(np.maximum(0.0, 1.0 - cos_t * cos_t))
+    phi = 2.0 * np.pi * u[:, 1]
+    return np.stack([sin_t * np.cos(phi), sin_t * np.sin(phi), cos_t], axis=-1)
+
+
+def _mip_sampler(mip: CubeMip):
+    """A trilinear sampler ``f(dirs, lod)`` over a mip chain, padded tables built once."""
+    sizes = [lv.size for lv in mip.levels]
+    chans = mip.levels[0].channels
+    flats = [_cube.padded_faces(lv.faces).reshape(-1, chans) for lv in mip.levels]
+    offsets = np.cumsum([0] + [f.shape[0] for f in flats[:-1]]).astype(np.int32)
+    flat = jnp.concatenate(flats, axis=0)
+    nl = len(sizes)
+    size_tab = jnp.asarray(sizes, jnp.int32)
+    off_tab = jnp.asarray(offsets, jnp.int32)
+
+    def sample(dirs, lod):
+        face, s, t = _cube.face_st(dirs)
+        lod = jnp.clip(jnp.broadcast_to(lod, s.shape), 0.0, nl - 1.0)
+        l0 = jnp.clip(jnp.floor(lod), 0, max(nl - 2, 0)).astype(jnp.int32)
+        frac = (lod - l0.astype(lod.dtype))[..., None]
+        l1 = jnp.minimum(l0 + 1, nl - 1)
+        a = _cube._bilinear_flat(flat, face, s, t, size_tab[l0], off_tab[l0])
+        b = _cube._bilinear_flat(flat, face, s, t, size_tab[l1], off_tab[l1])
+        return a + frac * (b - a)
+
+    return sample
+
+
+def _prefilter_level(source: CubeMip, size: int, roughness: float, samples: int, chunk: int, lod_bias: float = 1.0) -> CubeMap:
+    """One prefiltered level of face ``size`` for perceptual ``roughness`` (> 0)."""
+    dtype = source.levels[0].faces.dtype
+    alpha = float(roughness) ** 2
+    base_size = source.levels[0].size
+    h_local = _ggx_half_vectors(samples, alpha)
+    n_dot_h = h_local[:, 2]
+    n_dot_l = 2.0 * n_dot_h * n_dot_h - 1.0
+    keep = n_dot_l > 0.0
+    h_local, n_dot_h, n_dot_l = h_local[keep], n_dot_h[keep], n_dot_l[keep]
+    # pdf of l with n = v: D(h) (n.h) / (4 v.h) = D(h) / 4.
+    a2 = alpha * alpha
+    d = a2 / (np.pi * (n_dot_h**2 * (a2 - 1.0) + 1.0) ** 2)
+    omega_s = 4.0 / (samples * d)
+    omega_p = 4.0 * np.pi / (6.0 * base_size * base_size)
+    lod = np.maximum(0.5 * np.log2(omega_s / omega_p) + lod_bias, 0.0)
+    m = h_local.shape[0]
+    mc = -(-m // chunk) * chunk
+    pad = mc - m
+    # Padded samples get zero weight.
+    h_local = np.concatenate([h_local, np.tile([[0.0, 0.0, 1.0]], (pad, 1))])
+    weight = np.concatenate([n_dot_l, np.zeros(pad)])
+    lod = np.concatenate([lod, np.zeros(pad)])
+    sample = _mip_sampler(source)
+
+    nrm = _cube.texel_directions(size, dtype).reshape(-1, 3)
+    t, b = frame(nrm)
+    hs = jnp.asarray(h_local.reshape(-1, chunk, 3), dtype)
+    ws = jnp.asarray(weight.reshape(-1, chunk), dtype)
+    lods = jnp.asarray(lod.reshape(-1, chunk), dtype)
+
+    def body(acc, xs):
+        hc, wc, lc = xs
+        h = t[:, None, :] * hc[None, :, 0:1] + b[:, None, :] * hc[None, :, 1:2] + nrm[:, None, :] * hc[None, :, 2:3]
+        l = 2.0 * dot(nrm[:, None, :], h)[..., None] * h - nrm[:, None, :]
+        vals = sample(l, jnp.broadcast_to(lc[None, :], l.shape[:-1]))
+        return acc + jnp.einsum("nkc,k->nc", vals, wc), None
+
+    init = jnp.zeros((nrm.shape[0], source.levels[0].channels), dtype)
+    acc, _ = jax.lax.scan(body, init, (hs, ws, lods))
+    out = acc / jnp.asarray(weight.sum(), dtype)
+    return CubeMap(out.reshape(6, size, size, -1))
+
+
+def prefilter_ggx(
+    cube: CubeMap,
+    num_levels: int | None = None,
+    roughness=None,
+    samples: int = 512,
+    min_size: int = 4,
+    chunk: int = 32,
+    lod_bias: float = 0.0,
+) -> PrefilteredCube:
+    """GGX-prefiltered mip chain: level ``k`` has face ``S / 2^k`` and roughness ``roughness[k]``.
+
+    ``roughness``: perceptual roughness per level (alpha = r^2), increasing; default
+    ``linspace(0, 1, num_levels)``. ``num_levels`` defaults to the levels down to face
+    ``min_size``. A level of roughness 0 is the (area-correctly reduced) map itself.
+    ``samples`` GGX importance samples per texel with filtered lookups (module doc);
+    ``lod_bias`` is added to the sample's source level (Karis and Filament use +1 for
+    smoother, blurrier results; 0 is closer to the true lobe integral: measured within
+    2 % of a brute-force integral at texel centres with 512 samples).
+    Linear in ``cube``, so differentiable with respect to it.
+    """
+    size = cube.size
+    max_levels = 1
+    while size >> max_levels >= min_size and (size >> (max_levels - 1)) % 2 == 0:
+        max_levels += 1
+    if num_levels is None:
+        num_levels = len(roughness) if roughness is not None else max_levels
+    num_levels = int(num_levels)
+    if num_levels > max_levels:
+        raise ValueError(f"a face of {size} texels gives at most {max_levels} levels down to {min_size}, not {num_levels}")
+    if roughness is None:
+        roughness = np.linspace(0.0, 1.0, num_levels) if num_levels > 1 else np.zeros(1)
+    roughness = tuple(float(r) for r in np.asarray(roughness, np.float64).reshape(-1))
+    if len(roughness) != num_levels or any(b < a for a, b in zip(roughness, roughness[1:])):
+        raise ValueError("roughness must give one non-decreasing value per level")
+    source = mipmap(cube)
+    levels = []
+    for k, r in enumerate(roughness):
+        sk = size >> k
+        if r <= 0.0:
+            levels.append(source.levels[k])
+        else:
+            levels.append(_prefilter_level(source, sk, r, samples, chunk, lod_bias))
+    return PrefilteredCube(tuple(levels), roughness)
+
+
+def roughness_to_lod(mip: PrefilteredCube, roughness: Float[Array, "..."] | float) -> Float[Array, "..."]:
+    """Fractional level of detail at which ``mip`` holds ``roughness`` (piecewise linear in r)."""
+    r_levels = jnp.asarray(mip.roughness)
+    return jnp.interp(jnp.asarray(roughness, r_levels.dtype), r_levels, jnp.arange(len(mip.roughness), dtype=r_levels.dtype))
+
+
+# --------------------------------------------------------------------------------------
+# Split-sum table
+
+
+def _smith_g2(n_dot_v, n_dot_l, alpha, geometry: str):
+    if geometry == "smith":
+        a2 = alpha * alpha
+
+        def lam(mu):
+            mu2 = mu * mu
+            return 0.5 * (-1.0 + jnp.sqrt(1.0 + a2 * (1.0 - mu2) / mu2))
+
+        return 1.0 / (1.0 + lam(n_dot_v) + lam(n_dot_l))
+    if geometry == "schlick":
+        k = alpha / 2.0
+        return (n_dot_v / (n_dot_v * (1.0 - k) + k)) * (n_dot_l / (n_dot_l * (1.0 - k) + k))
+    raise ValueError(f"unknown geometry term {geometry!r}; use 'smith' or 'schlick'")
+
+
+def _split_sum_values(n_dot_v, roughness, samples: int, geometry: str, dtype):
+    """(A, B) at arrays of n.v and perceptual roughness (same shape), GGX importance sampled."""
+    u = jnp.asarray(hammersley(samples), dtype)
+    alpha = (roughness * roughness)[..., None]
+    a2 = alpha * alpha
+    cos_h = jnp.sqrt((1.0 - u[:, 0]) / (1.0 + (a2 - 1.0) * u[:, 0]))
+    sin_h = jnp.sqrt(jnp.maximum(0.0, 1.0 - cos_h * cos_h))
+    phi = 2.0 * jnp.pi * u[:, 1]
+    nv = n_dot_v[..., None]
+    v = (jnp.sqrt(jnp.maximum(0.0, 1.0 - nv * nv)), jnp.zeros_like(nv), nv)
+    h = (sin_h * jnp.cos(phi), sin_h * jnp.sin(phi), cos_h)
+    v_dot_h = v[0] * h[0] + v[1] * h[1] + v[2] * h[2]
+    n_dot_l = 2.0 * v_dot_h * h[2] - nv
+    ok = n_dot_l > 0.0
+    nl = jnp.where(ok, n_dot_l, 1.0)
+    vh = jnp.maximum(v_dot_h, 0.0)
+    g = _smith_g2(nv, nl, alpha, geometry)
+    # Sample weight for h ~ D (n.h): f (n.l) / pdf_l = G (v.h) / ((n.h)(n.v)).
+    g_vis = jnp.where(ok, g * vh / (cos_h * nv), 0.0)
+    fc = (1.0 - vh) ** 5
+    a = jnp.mean((1.0 - fc) * g_vis, axis=-1)
+    b = jnp.mean(fc * g_vis, axis=-1)
+    return a, b
+
+
+def split_sum_table(n: int = 32, samples: int = 8192, geometry: str = "smith", dtype=jnp.float32) -> Float[Array, "n n 2"]:
+    """The (n, n, 2) split-sum table ``[i, j] = (A, B)`` at ``n.v = (i + 0.5) / n`` and
+    perceptual roughness ``r = (j + 0.5) / n`` (texel centres; alpha = r^2).
+
+    ``samples`` Hammersley GGX samples per entry (grazing n.v needs thousands: 8192 give
+    ~1e-3 against a brute-force integral). Rows are computed one at a time (lax.map).
+    """
+    c = (jnp.arange(n, dtype=dtype) + 0.5) / n
+
+    def row(nv):
+        a, b = _split_sum_values(jnp.full((n,), nv, dtype), c, samples, geometry, dtype)
+        return jnp.stack([a, b], axis=-1)
+
+    return jax.lax.map(row, c)
+
+
+def split_sum_lookup(table: Float[Array, "n n 2"], n_dot_v, roughness) -> Float[Array, "... 2"]:
+    """Bilinear lookup of the split-sum table (clamped to the texel centres at the borders)."""
+    n = table.shape[0]
+    x = jnp.clip(jnp.asarray(n_dot_v) * n - 0.5, 0.0, n - 1.0)
+    y = jnp.clip(jnp.asarray(roughness) * n - 0.5, 0.0, n - 1.0)
+    x, y = jnp.broadcast_arrays(x, y)
+    x0 = jnp.clip(jnp.floor(x), 0, n - 2).astype(jnp.int32)
+    y0 = jnp.clip(jnp.floor(y), 0, n - 2).astype(jnp.int32)
+    fx = (x - x0)[..., None]
+    fy = (y - y0)[..., None]
+    v00, v01 = table[x0, y0], table[x0, y0 + 1]
+    v10, v11 = table[x0 + 1, y0], table[x0 + 1, y0 + 1]
+    return (v00 * (1 - fx) + v10 * fx) * (1 - fy) + (v01 * (1 - fx) + v11 * fx) * fy
+
+
+def ggx_split_sum(
+    mip: PrefilteredCube,
+    table: Float[Array, "n n 2"],
+    normals: Float[Array, "... 3"],
+    view_dirs: Float[Array, "... 3"],
+    roughness,
+    f0,
+) -> Float[Array, "... C"]:
+    """Specular radiance ``prefiltered(R, r) * (f0 A + B)`` (module doc).
+
+    ``view_dirs`` point from the surface toward the eye; ``roughness`` is perceptual
+    (alpha = r^2), scalar or per point; ``f0`` scalar, (C,) or (..., C).
+    """
+    n = safe_normalize(jnp.asarray(normals))
+    v = safe_normalize(jnp.asarray(view_dirs))
+    n_dot_v = jnp.clip(dot(n, v), 1e-4, 1.0)
+    r_dir = 2.0 * dot(n, v)[..., None] * n - v
+    rough = jnp.broadcast_to(jnp.asarray(roughness, n.dtype), n_dot_v.shape)
+    lod = roughness_to_lod(mip, rough)
+    pref = _mip_sampler(mip)(r_dir, lod)
+    ab = split_sum_lookup(table, n_dot_v, rough)
+    return pref * (jnp.asarray(f0, pref.dtype) * ab[..., 0:1] + ab[..., 1:2])

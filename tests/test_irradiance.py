@@ -1,0 +1,410 @@
+"""Irradiance: constants, the one-light statistics, sh/exact/auto on real maps, float32 sums,
+gradients, the export formats and the CLI helper.
+
+Error definitions used below (stated once):
+- "per-normal relative": |E - E_ref| / max(E_ref, 0.01 mean(E_ref)), per normal and channel
+  (the floor only matters for near-black normals; it never binds on the maps here);
+- "peak relative": |E - E_ref| / max_n E_ref, per channel, the normalisation of the issue's
+  one-light statistics ("9.4 % of the peak").
+E_ref is a float64 numpy brute-force sum over texels written in this file.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+import pytest
+
+import envmap_jax.lighting as lt
+from envmap_jax.maps import CubeMap, LatLong, procedural_sky
+from envmap_jax.maps import cubemap as cm
+from envmap_jax.maps import latlong as ll
+from envmap_jax.maps.sphere import fibonacci_sphere
+
+DATA = Path(__file__).parents[2] / "shared" / "data" / "envmaps"
+POLYHAVEN = sorted((DATA / "polyhaven_1k").glob("*.hdr"))
+SMALL = sorted((DATA / "small_256x128").glob("*.hdr"))
+
+
+def _read_hdr(path) -> np.ndarray:
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        pytest.skip(f"OpenImageIO cannot open {path}")
+    img = inp.read_image("float")
+    inp.close()
+    return np.asarray(img, np.float32)[..., :3]
+
+
+def _exact_latlong_np(img, normals, factor=1, keep_bright=0):
+    """float64 brute force over a lat-long map (top row +Y). With ``factor`` > 1 the map
+    minus its ``keep_bright`` brightest texels is reduced area-correctly (power summed
+    over factor x factor blocks, placed at the block centre) while those texels stay
+    exact at full resolution (a sun keeps its exact direction and power)."""
+    img = img.astype(np.float64)
+    h, w, c = img.shape
+    dirs = ll._texel_grid_np(h, w)
+    power = img * ll._solid_angles_np(h, w)[..., None]
+    lum = (img @ [0.2126, 0.7152, 0.0722]).reshape(-1)
+    bright = np.zeros(h * w, bool)
+    if keep_bright:
+        bright[np.argsort(-lum)[:keep_bright]] = True
+    bright = bright.reshape(h, w)
+    rest = np.where(bright[..., None], 0.0, power)
+    rest = rest.reshape(h // factor, factor, w // factor, factor, c).sum(axis=(1, 3)).reshape(-1, c)
+    d = np.concatenate([dirs[bright], ll._texel_grid_np(h // factor, w // factor).reshape(-1, 3)])
+    p = np.concatenate([power[bright], rest])
+    out = np.zeros((normals.shape[0], c))
+    for s in range(0, d.shape[0], 16384):
+        out += np.maximum(normals @ d[s : s + 16384].T, 0.0) @ p[s : s + 16384]
+    return out
+
+
+def _per_normal_rel(e, ref):
+    return np.abs(e - ref) / np.maximum(ref, 0.01 * ref.mean(axis=0, keepdims=True))
+
+
+def _peak_rel(e, ref):
+    return np.abs(e - ref) / ref.max(axis=0, keepdims=True)
+
+
+# --------------------------------------------------------------------------------------
+# Constants
+
+
+def _a_l_by_integration(l):
+    p = np.polynomial.legendre.Legendre.basis(l).convert(kind=np.polynomial.Polynomial)
+    q = (p * np.polynomial.Polynomial([0, 1])).integ()
+    return 2 * np.pi * (q(1.0) - q(0.0))
+
+
+def test_clamped_cosine_coefficients():
+    published = {0: np.pi, 1: 2 * np.pi / 3, 2: np.pi / 4, 3: 0.0, 4: -np.pi / 24, 5: 0.0, 6: np.pi / 64}
+    for l, v in published.items():
+        assert abs(lt.clamped_cosine_sh(l) - v) < 1e-6
+    for l in range(16):
+        assert abs(lt.clamped_cosine_sh(l) - _a_l_by_integration(l)) < 1e-9
+
+
+def test_rh_constants():
+    published = np.array([0.429043, 0.511664, 0.743125, 0.886227, 0.247708])
+    exact = np.asarray(lt.RH_CONSTANTS)
+    # c1, c2, c4, c5 agree with the paper to 1e-6. The paper's c3 = 0.743125 is 3 c5 not
+    # correctly rounded: the exact value (3/4) sqrt(5/pi) pi/4 ... = 0.74312387 is 1.13e-6 away.
+    np.testing.assert_allclose(exact[[0, 1, 3, 4]], published[[0, 1, 3, 4]], atol=1e-6)
+    assert abs(exact[2] - 3 * exact[4]) < 1e-15 and abs(exact[2] - published[2]) < 1.2e-6
+    # Independent closed forms: c1 = pi/4 * sqrt(15/pi)/4, c2 = (2 pi/3) sqrt(3/pi) / 4, ...
+    np.testing.assert_allclose(
+        exact,
+        [np.sqrt(15 * np.pi) / 16, np.sqrt(3 * np.pi) / 6, 3 * np.sqrt(5 * np.pi) / 16, np.sqrt(np.pi) / 2, np.sqrt(5 * np.pi) / 16],
+        rtol=1e-12,
+    )
+
+
+def test_bands_up_to_two_hold_127_of_128():
+    energy = lambda l: (2 * l + 1) / (4 * np.pi) * lt.clamped_cosine_sh(l) ** 2  # noqa: E731
+    total = 2 * np.pi / 3  # int max(0, cos)^2 over the sphere
+    assert abs(sum(energy(l) for l in range(3)) / total - 127 / 128) < 1e-12
+    assert abs(sum(energy(l) for l in range(200)) / total - 1.0) < 1e-5
+
+
+def test_order3_equals_order2():
+    sky = procedural_sky(16)
+    n = jnp.asarray(fibonacci_sphere(300), jnp.float32)
+    e2 = lt.irradiance(sky, n, method="sh", order=2)
+    e3 = lt.irradiance(sky, n, method="sh", order=3)
+    np.testing.assert_allclose(np.asarray(e3), np.asarray(e2), rtol=1e-5, atol=1e-5)
+
+
+# --------------------------------------------------------------------------------------
+# One directional light
+
+
+def test_one_directional_light_at_order2():
+    # Reference statistics from the Legendre expansion f2(x) = 1/4 + x/2 + 5/16 P2(x).
+    x = np.linspace(-1, 1, 400001)
+    f = np.maximum(x, 0)
+    f2 = 0.25 + 0.5 * x + 5 / 16 * 0.5 * (3 * x * x - 1)
+    ref_max, ref_min = np.abs(f2 - f).max(), f2.min()
+    ref_rms = np.sqrt(np.trapezoid((f2 - f) ** 2, x) / np.trapezoid(f * f, x))
+    assert abs(ref_max - 0.094) < 5e-4 and abs(ref_min + 0.0396) < 5e-4 and abs(ref_rms - 0.088) < 5e-4
+    assert abs(x[np.argmax(np.abs(f2 - f))]) < 1e-3 and abs(ref_rms - 1 / np.sqrt(128)) < 1e-6
+
+    # The library, on a map whose only light is one texel (a delta of power P at its centre).
+    size = 16
+    faces = np.zeros((6, size, size, 1), np.float32)
+    faces[4, 5, 9, 0] = 1000.0
+    env = CubeMap(jnp.asarray(faces))
+    d = cm._texel_grid_np(size)[4, 5, 9]
+    power = 1000.0 * cm._solid_angles_np(size)[4, 5, 9]
+    normals = fibonacci_sphere(200_000)
+    e = np.asarray(lt.irradiance(env, jnp.asarray(normals, jnp.float32), method="sh", order=2))[:, 0]
+    exact = power * np.maximum(normals @ d, 0.0)
+    err = e - exact
+    assert abs(np.abs(err).max() / power - ref_max) < 5e-4
+    assert abs(e.min() / power - ref_min) < 5e-4
+    assert abs(np.sqrt(np.mean(err**2) / np.mean(exact**2)) - ref_rms) < 5e-4
+    assert abs(normals[np.argmax(np.abs(err))] @ d) < 5e-3
+    # The exact method reproduces the delta exactly.
+    e_exact = np.asarray(lt.irradiance(env, jnp.asarray(normals[:2000], jnp.float32), method="exact"))[:, 0]
+    np.testing.assert_allclose(e_exact, exact[:2000], rtol=1e-5, atol=1e-5 * power)
+
+
+def test_quadratic_form_equals_order2_sh():
+    sky = procedural_sky(16)
+    c = lt.sh_project(sky, 2)
+    n = jnp.asarray(fibonacci_sphere(500), jnp.float32)
+    q = lt.eval_quadratic_form(lt.irradiance_quadratic_form(c), n)
+    np.testing.assert_allclose(np.asarray(q), np.asarray(lt.sh_irradiance(c, n)), rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("order", [2, 4])
+def test_nonneg_window_keeps_sun_irradiance_nonnegative(order):
+    # Two suns on black: the plain expansion rings below zero, the windowed one must not.
+    faces = np.zeros((6, 16, 16, 1), np.float32)
+    faces[0, 3, 4, 0] = faces[2, 9, 9, 0] = 5e4
+    env = CubeMap(jnp.asarray(faces))
+    n = jnp.asarray(fibonacci_sphere(20000), jnp.float32)
+    plain = np.asarray(lt.irradiance(env, n, method="sh", order=order))
+    win = np.asarray(lt.irradiance(env, n, method="sh", order=order, window="nonneg"))
+    assert plain.min() < -0.01 * plain.max()
+    assert win.min() >= -1e-6 * win.max()
+
+
+# --------------------------------------------------------------------------------------
+# exact vs float64 brute force, float32 accuracy
+
+
+def test_exact_matches_float64_bruteforce_cube_and_latlong():
+    sky = procedural_sky(16)
+    n = fibonacci_sphere(100)
+    dirs = cm._texel_grid_np(16).reshape(-1, 3)
+    p = np.asarray(sky.faces, np.float64).reshape(-1, 3) * cm._solid_angles_np(16).reshape(-1, 1)
+    ref = np.maximum(n @ dirs.T, 0) @ p
+    got = np.asarray(lt.irradiance_exact(sky, jnp.asarray(n, jnp.float32), max_elements=4096, texel_block=256))
+    np.testing.assert_allclose(got, ref, rtol=1e-5)
+    img = np.asarray(procedural_sky(16, kind="latlong").image)
+    got = np.asarray(lt.irradiance_exact(LatLong(jnp.asarray(img)), jnp.asarray(n, jnp.float32)))
+    np.testing.assert_allclose(got, _exact_latlong_np(img, n), rtol=1e-5)
+
+
+def test_float32_exact_with_3e5_sun_matches_float64():
+    size = 512
+    dirs = cm._texel_grid_np(size).reshape(-1, 3)
+    omega = cm._solid_angles_np(size).reshape(-1)
+    vals = np.stack([1.0 + 0.5 * dirs[:, 1], 0.7 + 0.2 * dirs[:, 0] ** 2, 0.4 + 0.1 * dirs[:, 2]], axis=-1)
+    sun = np.array([0.4, 0.7, 0.3]) / np.linalg.norm([0.4, 0.7, 0.3])
+    vals[np.argsort(-(dirs @ sun))[:4]] = 3.0e5
+    vals32 = vals.astype(np.float32)
+    normals = fibonacci_sphere(16)
+    got = np.asarray(lt.irradiance_exact(CubeMap(jnp.asarray(vals32.reshape(6, size, size, 3))), jnp.asarray(normals, jnp.float32)))
+    ref = np.maximum(normals @ dirs.T, 0.0) @ (vals32.astype(np.float64) * omega[:, None])
+    # The sums themselves are pairwise (their error is ~1e-7 here); what remains is the
+    # float32 rounding of the cosine n . w (~1e-7 absolute) times the sun's power, which
+    # reaches 1.03e-6 of E on one normal. Total power and SH sums meet 1e-6 (test_sh.py).
+    rel = np.abs(got / ref - 1.0)
+    assert rel.max() < 2e-6 and np.median(rel) < 2e-7
+
+
+# --------------------------------------------------------------------------------------
+# Real maps
+
+
+def _sunless_maps():
+    names = {"pisa_256x128", "uffizi_256x128", "wells_256x128", "potsdamer_platz_1k", "lebombo_1k"}
+    return [p for p in SMALL + POLYHAVEN if p.stem in names]
+
+
+@pytest.mark.parametrize("path", _sunless_maps() or [None], ids=lambda p: p.stem if p else "missing")
+def test_sh_order2_vs_exact_on_real_maps_without_sun(path):
+    if path is None:
+        pytest.skip(f"real maps not found under {DATA}")
+    img = _read_hdr(path)
+    normals = cm._texel_grid_np(16).reshape(-1, 3)
+    factor = 1 if img.shape[0] <= 256 else 4
+    ref = _exact_latlong_np(img, normals, factor=factor, keep_bright=4096 if factor > 1 else 0)
+    e = np.asarray(lt.irradiance(LatLong(jnp.asarray(img)), jnp.asarray(normals, jnp.float32), method="sh", order=2))
+    rel = _peak_rel(e, ref)
+    assert rel.mean() <= 0.01 and rel.max() <= 0.05, (path.stem, rel.mean(), rel.max())
+
+
+def test_ennis_window_breaks_order2_but_not_auto():
+    path = DATA / "small_256x128" / "ennis_256x128.hdr"
+    if not path.exists():
+        pytest.skip(f"{path} not found")
+    img = _read_hdr(path)
+    normals = cm._texel_grid_np(16).reshape(-1, 3)
+    ref = _exact_latlong_np(img, normals)
+    env = LatLong(jnp.asarray(img))
+    n32 = jnp.asarray(normals, jnp.float32)
+    sh_rel = _peak_rel(np.asarray(lt.irradiance(env, n32, method="sh", order=2)), ref)
+    assert sh_rel.mean() > 0.01  # the compact bright window is beyond order 2 (measured 1.9 %)
+    auto = _per_normal_rel(np.asarray(lt.irradiance(env, n32, method="auto")), ref)
+    assert auto.mean() <= 0.005 and auto.max() <= 0.02
+
+
+@pytest.mark.slow
+def test_auto_vs_exact_on_all_polyhaven_maps():
+    if len(POLYHAVEN) < 10:
+        pytest.skip(f"the ten Poly Haven maps are not under {DATA / 'polyhaven_1k'}")
+    normals = cm._texel_grid_np(16).reshape(-1, 3)
+    n32 = jnp.asarray(normals, jnp.float32)
+    worst = {}
+    for path in POLYHAVEN:
+        img = _read_hdr(path)
+        # Reference: the 4096 brightest texels (sun, lamps) exact at full resolution, the
+        # rest reduced 4x4 area-correctly (checked: <= 0.08 % from the full-resolution sum).
+        ref = _exact_latlong_np(img, normals, factor=4, keep_bright=4096)
+        model = lt.irradiance_auto(LatLong(jnp.asarray(img)), num_normals=normals.shape[0])
+        rel = _per_normal_rel(np.asarray(model(n32)), ref)
+        worst[path.stem] = (rel.mean(), rel.max(), model.describe()["family"])
+        assert np.isfinite(rel).all()
+    bad = {k: v for k, v in worst.items() if not (v[0] <= 0.005 and v[1] <= 0.02)}
+    assert not bad, bad
+
+
+# --------------------------------------------------------------------------------------
+# auto model, maps, gradients
+
+
+def test_auto_model_reports_its_choice_and_is_accurate():
+    sky = procedural_sky(32)
+    n = jnp.asarray(fibonacci_sphere(500), jnp.float32)
+    model = lt.irradiance_auto(sky, num_normals=500)
+    info = model.describe()
+    for key in ("family", "num_texel_lights", "order", "est_mean", "est_max", "status", "candidates", "cost_ratio_vs_sh2"):
+        assert key in info
+    ref = np.asarray(lt.irradiance(sky, n, method="exact"))
+    rel = _per_normal_rel(np.asarray(model(n)), ref)
+    assert rel.mean() <= 0.005 and rel.max() <= 0.02
+    sh2 = _per_normal_rel(np.asarray(lt.irradiance(sky, n, method="sh")), ref)
+    assert sh2.max() > 0.2  # the sun breaks plain order-2 SH
+
+
+def test_irradiance_map_is_a_cubemap_of_E():
+    sky = procedural_sky(16)
+    emap = lt.irradiance_map(sky, 8, method="exact")
+    assert isinstance(emap, CubeMap) and emap.faces.shape == (6, 8, 8, 3)
+    n = cm.texel_directions(8).reshape(-1, 3)
+    np.testing.assert_allclose(np.asarray(emap.faces).reshape(-1, 3), np.asarray(lt.irradiance_exact(sky, n)), rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(method="exact"),
+        dict(method="sh", order=2),
+        dict(method="sh", order=4, window="hann"),
+        dict(method="auto", num_lights=8, order=2),
+        dict(method="auto", num_lights=8, grid=4),
+    ],
+    ids=["exact", "sh2", "sh4-hann", "auto-sh", "auto-grid"],
+)
+def test_gradients_finite_and_match_finite_differences(kwargs):
+    sky = procedural_sky(8)
+    faces = sky.faces
+    # Hard normals: cube corner, edge, poles, a grazing one.
+    normals = jnp.asarray(
+        np.concatenate([[[1, 1, 1], [1, 1, 0], [0, 1, 0], [0, -1, 0], [1, 1e-7, 0]] / np.linalg.norm([[1, 1, 1], [1, 1, 0], [0, 1, 0], [0, -1, 0], [1, 1e-7, 0]], axis=1, keepdims=True), fibonacci_sphere(20)]),
+        jnp.float32,
+    )
+    weights = jnp.asarray(np.random.default_rng(0).normal(size=(normals.shape[0], 3)), jnp.float32)
+
+    def loss(f):
+        return jnp.sum(lt.irradiance(CubeMap(f), normals, **kwargs) * weights)
+
+    g = jax.grad(loss)(faces)
+    assert np.isfinite(np.asarray(g)).all()
+    direction = jnp.asarray(np.random.default_rng(1).normal(size=faces.shape), jnp.float32)
+    # Keep the structure fixed: the direction must not reorder the brightest texels.
+    eps = 1e-2
+    fd = (loss(faces + eps * direction) - loss(faces - eps * direction)) / (2 * eps)
+    an = jnp.sum(g * direction)
+    assert abs(float(fd) - float(an)) <= 2e-3 * max(1.0, abs(float(an))) + 1e-3 * float(jnp.sum(jnp.abs(g * direction)))
+
+
+def test_auto_under_jit_needs_structure():
+    sky = procedural_sky(8)
+    n = jnp.asarray(fibonacci_sphere(10), jnp.float32)
+    f = jax.jit(lambda faces: lt.irradiance(CubeMap(faces), n, method="auto"))
+    with pytest.raises(ValueError, match="num_lights"):
+        f(sky.faces)
+    g = jax.jit(lambda faces: lt.irradiance(CubeMap(faces), n, method="auto", num_lights=4, order=2))
+    assert np.isfinite(np.asarray(g(sky.faces))).all()
+
+
+# --------------------------------------------------------------------------------------
+# Export formats (checked against the published evaluation code of each consumer)
+
+
+def _threejs_get_irradiance_at(c, n):
+    # three.js src/math/SphericalHarmonics3.js getIrradianceAt
+    x, y, z = n
+    return (
+        c[0] * 0.886227
+        + c[1] * 2.0 * 0.511664 * y
+        + c[2] * 2.0 * 0.511664 * z
+        + c[3] * 2.0 * 0.511664 * x
+        + c[4] * 2.0 * 0.429043 * x * y
+        + c[5] * 2.0 * 0.429043 * y * z
+        + c[6] * (0.743125 * z * z - 0.247708)
+        + c[7] * 2.0 * 0.429043 * x * z
+        + c[8] * 0.429043 * (x * x - y * y)
+    )
+
+
+def _filament_irradiance_sh(c, n):
+    # Filament shaders: Irradiance_SphericalHarmonics (pre-scaled coefficients, gives E / pi)
+    x, y, z = n
+    return c[0] + c[1] * y + c[2] * z + c[3] * x + c[4] * y * x + c[5] * y * z + c[6] * (3 * z * z - 1) + c[7] * z * x + c[8] * (x * x - y * y)
+
+
+def _babylon_irradiance(c, n):
+    # Babylon.js SH3ylmBasisConstants (with the Condon-Shortley phase) x trigonometric terms
+    x, y, z = n
+    k = [
+        np.sqrt(1 / (4 * np.pi)),
+        -np.sqrt(3 / (4 * np.pi)),
+        np.sqrt(3 / (4 * np.pi)),
+        -np.sqrt(3 / (4 * np.pi)),
+        np.sqrt(15 / (4 * np.pi)),
+        -np.sqrt(15 / (4 * np.pi)),
+        np.sqrt(5 / (16 * np.pi)),
+        -np.sqrt(15 / (4 * np.pi)),
+        np.sqrt(15 / (16 * np.pi)),
+    ]
+    t = [1, y, z, x, x * y, y * z, 3 * z * z - 1, x * z, x * x - y * y]
+    return sum(c[i] * k[i] * t[i] for i in range(9))
+
+
+def test_export_formats_against_published_definitions():
+    sky = procedural_sky(16)
+    coeffs = np.asarray(lt.sh_project(sky, 2), np.float64)
+    n = fibonacci_sphere(50)
+    e = np.asarray(lt.sh_irradiance(jnp.asarray(coeffs, jnp.float32), jnp.asarray(n, jnp.float32)), np.float64)
+    out = lt.export_sh(coeffs)
+    three = np.asarray(out["threejs_SphericalHarmonics3"])
+    fil = np.asarray(out["filament_sh_txt_prescaled"])
+    gltf = np.asarray(out["gltf_EXT_lights_image_based_irradianceCoefficients"])
+    for i, ni in enumerate(n):
+        np.testing.assert_allclose(_threejs_get_irradiance_at(three, ni), e[i], rtol=2e-5, atol=1e-4)
+        np.testing.assert_allclose(_filament_irradiance_sh(fil, ni) * np.pi, e[i], rtol=2e-5, atol=1e-4)
+        np.testing.assert_allclose(_babylon_irradiance(gltf, ni), e[i], rtol=2e-5, atol=1e-4)
+    lines = out["filament_sh_txt"].splitlines()
+    assert len(lines) == 9 and lines[0].endswith("// L00, irradiance, pre-scaled base") and "L2-2" in lines[4]
+
+
+def test_irradiance_command_helper():
+    sky = procedural_sky(16)
+    import json
+
+    for method in ("auto", "sh", "exact"):
+        cube, info = lt.irradiance_command(sky, method=method, size=8)
+        assert isinstance(cube, CubeMap) and cube.faces.shape == (6, 8, 8, 3)
+        assert np.isfinite(np.asarray(cube.faces)).all()
+        text = json.dumps(lt.sh_export._jsonable(info))
+        assert "threejs_SphericalHarmonics3" in text and info["method"] == method
+    with pytest.raises(ValueError):
+        lt.irradiance_command(sky, method="nope")
