@@ -8,6 +8,8 @@
     envmap-jax irradiance ENV OUT [--method {auto,sh,exact}] [--order L] [--size N] [--sh-json F]
     envmap-jax fit PHOTO [PHOTO ...] --out ENV [--size N|auto] [--sphere CX,CY,R|auto]
                [--fov DEG | --orthographic] [--ball SPEC] [--report F]
+               (also writes ENV's stem + .uncertainty and .residual.exr; several PHOTOs are
+               exposure brackets of one view)
     envmap-jax demo [--out DIR]
 
 Every command exits with status 2 and one line on stderr for bad input, never writes a
@@ -151,23 +153,43 @@ def _cmd_irradiance(args) -> int:
     return 0
 
 
-def _cmd_fit(args) -> int:
-    from .inverse import fit_cli
+def _fit_side_paths(out: str) -> tuple[str, str]:
+    """Where ``fit`` writes the uncertainty map and the residual image, beside OUT."""
+    root, ext = os.path.splitext(out)
+    return f"{root}.uncertainty{ext or '.exr'}", f"{root}.residual.exr"
 
-    outs = [args.out] + ([args.report] if args.report else [])
+
+def _cmd_fit(args) -> int:
+    import numpy as np
+
+    from .inverse import fit_probe
+    from .io import write_envmap, write_image
+
+    std_path, resid_path = _fit_side_paths(args.out)
+    outs = [args.out, std_path, resid_path] + ([args.report] if args.report else [])
     _check_distinct(list(args.photos), outs)
-    sphere = None if args.sphere == "auto" else _floats(args.sphere, 3, "--sphere")
-    size = None if args.size == "auto" else int(args.size)
-    report = fit_cli(
-        args.photos,
-        out=args.out,
-        size=size,
-        sphere=sphere,
-        fov=None if args.orthographic else args.fov,
-        ball=args.ball,
-        report_path=args.report,
-    )
-    print(f"wrote {args.out}: {report.get('summary', '')}")
+    sphere = "auto" if args.sphere == "auto" else _floats(args.sphere, 3, "--sphere")
+    if args.size == "auto":
+        size = "auto"
+    else:
+        try:
+            size = int(args.size)
+        except ValueError:
+            raise _UsageError(f"--size must be a positive integer or 'auto', got {args.size!r}") from None
+        if size < 1:
+            raise _UsageError(f"--size must be a positive integer or 'auto', got {args.size!r}")
+    photos = args.photos[0] if len(args.photos) == 1 else list(args.photos)
+    result = fit_probe(photos, size=size, sphere=sphere, fov=args.fov, orthographic=args.orthographic or None,
+                       ball=args.ball, model_error=args.model_error, progress=args.progress)
+    write_envmap(args.out, result.map, protect=args.photos)
+    write_envmap(std_path, result.uncertainty, protect=args.photos)
+    write_image(resid_path, np.nan_to_num(np.asarray(result.residual), nan=0.0), protect=args.photos)
+    report = dict(result.report, outputs={"map": args.out, "uncertainty": std_path, "residual": resid_path})
+    if args.report:
+        _write_text_atomic(args.report, json.dumps(report, indent=2, default=str))
+    sph = report.get("sphere", {})
+    print(f"wrote {args.out} (face {result.map.size}), {std_path}, {resid_path}"
+          + (f"; sphere {sph}" if sph else ""))
     return 0
 
 
@@ -237,8 +259,11 @@ def build_parser() -> argparse.ArgumentParser:
     g = s.add_mutually_exclusive_group()
     g.add_argument("--fov", type=float, default=None, help="the photo's vertical field of view in degrees")
     g.add_argument("--orthographic", action="store_true")
-    s.add_argument("--ball", default="chrome")
-    s.add_argument("--report", default=None, metavar="F")
+    s.add_argument("--ball", default="chrome", help="chrome (default), mirror, another conductor, NAME*SCALE")
+    s.add_argument("--report", default=None, metavar="F", help="JSON report of the fit")
+    s.add_argument("--model-error", type=float, default=0.02,
+                   help="relative model error added to the noise (real balls are not ideal spheres)")
+    s.add_argument("--progress", action="store_true", help="print the solver's progress")
     s.set_defaults(func=_cmd_fit)
 
     s = sub.add_parser("demo", help="the whole pipeline on the built-in procedural scene")

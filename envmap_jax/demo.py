@@ -75,10 +75,12 @@ def run_demo(out: str = "demo_out") -> dict:
         mean, mx = _rel_errors(vals, ref)
         summary["irradiance"][name] = {"seconds": secs, "mean_rel_err": mean, "max_rel_err": mx}
         print(f"   {name:12s} {secs:8.3f} {100 * mean:8.2f}% {100 * mx:8.2f}%")
-    describe = getattr(model, "describe", None)
-    choice = describe() if callable(describe) else str(model)
-    summary["irradiance"]["auto_choice"] = choice
-    print(f"   auto chose: {choice}")
+    choice = model.describe()
+    summary["irradiance"]["auto_choice"] = {k: v for k, v in choice.items() if k != "candidates"}
+    print(f"   auto chose the {choice['family']} model: {choice['num_lights_total']} exact lights + SH order "
+          f"{choice['order']} for the rest (estimated mean/max error {100 * choice['est_mean']:.2f}%/"
+          f"{100 * choice['est_max']:.2f}%, {choice['status']}; {len(choice['candidates'])} candidates weighed)")
+    print("   (times include compilation: each is a first call)")
     e_map = CubeMap(eval_irradiance_model(model, texel_directions(32)))
     io.write_envmap(os.path.join(out, "irradiance.exr"), e_map, layout="cube")
 
@@ -93,8 +95,19 @@ def run_demo(out: str = "demo_out") -> dict:
         print(f"   {material:12s} {secs:6.2f} s  -> {stem}.png")
 
     print("4. fit an HDR map from a noisy, clipped 8-bit photo of a chrome ball")
-    fit_summary = demo_fit(out)
+    fit_summary = demo_fit(out=out)
     summary["fit"] = fit_summary
+    sph = fit_summary["detected_sphere"]
+    print(f"   detected the ball: {sph}")
+    print(f"   fitted a 6x{fit_summary['face_size']}^2 map in {fit_summary['time_s']:.1f} s "
+          f"({fit_summary['iterations']} iterations, prior weight {fit_summary['prior_weight']:.3g})")
+    print(f"   over the {100 * fit_summary['seen_fraction']:.0f}% of texels the photo determines: median relative "
+          f"error {100 * fit_summary['median_relative_error']:.1f}%, 90th percentile "
+          f"{100 * fit_summary['p90_relative_error']:.1f}%")
+    if fit_summary.get("saturated_texels_lower_bound_ok") is not None:
+        print(f"   clipped (censored) texels at or above their bound: {100 * fit_summary['saturated_texels_lower_bound_ok']:.0f}%")
+    if fit_summary.get("unseen_std_over_seen_std") is not None:
+        print(f"   texels behind the ball are {fit_summary['unseen_std_over_seen_std']:.0f}x more uncertain than seen ones")
     summary["seconds"] = time.perf_counter() - t_all
     tmp = os.path.join(out, ".summary.json.tmp")
     with open(tmp, "w") as f:

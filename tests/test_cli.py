@@ -150,3 +150,36 @@ def test_render_and_irradiance_commands(sky, tmp_path):
     assert isinstance(irr, E.CubeMap) and irr.size == 8
     r = run("irradiance", sky, sky, cwd=tmp_path)
     assert r.returncode == 2
+
+
+def test_fit_command_on_a_rendered_photo(tmp_path):
+    """`fit` on an 8-bit photo of a chrome ball made from the analytic sky (no inverse crime)."""
+    from envmap_jax.inverse.fit import _encode_srgb
+    from envmap_jax.inverse.model import ProbeView, SphereCircle, parse_ball, sample_geometry
+    from envmap_jax.maps.procedural import default_sky, sky_radiance
+    from envmap_jax.io import write_image
+
+    n = 96
+    view = ProbeView(n, n, SphereCircle(n / 2, n / 2, 0.4 * n), None)
+    jj, ii = np.meshgrid(np.arange(n) + 0.5, np.arange(n) + 0.5)
+    geo = sample_geometry(view, jj[..., None], ii[..., None])
+    ball = parse_ball("chrome")
+    rad = sky_radiance(default_sky(), np.asarray(geo.dirs, np.float64)) * np.asarray(ball.reflectance(geo.cos), np.float64)
+    img = np.where(np.asarray(geo.hit)[..., None], rad, 0.05).mean(axis=2)
+    photo = tmp_path / "ball.png"
+    write_image(photo, np.clip(0.25 * img / np.median(img[img > 0.06]), 0, 1))
+    out = tmp_path / "env.exr"
+    r = run("fit", photo, "--out", out, "--orthographic", "--size", 8, "--report", tmp_path / "rep.json", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    env = read_envmap(out)
+    assert isinstance(env, E.CubeMap) and env.size == 8 and np.isfinite(np.asarray(env.faces)).all()
+    rep = json.loads((tmp_path / "rep.json").read_text())
+    assert abs(rep["sphere"]["r"] - 0.4 * n) < 1.5 and abs(rep["sphere"]["cx"] - n / 2) < 1.0
+    std = read_envmap(tmp_path / "env.uncertainty.exr")
+    f = np.asarray(std.faces).mean(-1)
+    assert np.median(f[4]) < np.median(f[5])  # +Z (seen head-on) is surer than -Z (behind the ball)
+    assert (tmp_path / "env.residual.exr").exists()
+    # a photo with no ball in it: one clear error, no output
+    write_image(tmp_path / "flat.png", np.full((64, 64, 3), 0.3, np.float32))
+    r = run("fit", tmp_path / "flat.png", "--out", tmp_path / "none.exr", cwd=tmp_path)
+    assert r.returncode == 2 and "error" in r.stderr and not (tmp_path / "none.exr").exists()

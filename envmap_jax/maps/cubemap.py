@@ -212,7 +212,7 @@ def padded_faces(faces: Float[Array, "6 S S C"]) -> Float[Array, "6 S+2 S+2 C"]:
     flat = faces.reshape(6 * size * size, chans)
     padded = flat[src.reshape(-1)]
     corner_vals = padded[corners].mean(axis=1)
-    padded = padded.at[corner_pos].set(corner_vals)
+    padded = padded.at[corner_pos].set(corner_vals, unique_indices=True)
     return padded.reshape(6, size + 2, size + 2, chans)
 
 

@@ -1,0 +1,769 @@
+"""The least-squares solve: an environment map from photos of a shiny ball.
+
+The problem (see :mod:`.model`): find cube texels ``x >= 0`` (6, S, S, 3) minimising
+
+    sum_p rho( (A x - y)_p / sigma_p )  +  lam * sum_(i,j) in E  phi( (x_i - x_j) / s_x )
+
+* ``A`` the linear photo model (:func:`.model.render_samples`), ``y`` the linear photo,
+  ``sigma`` the per-pixel noise (:mod:`.photo`); censored (clipped) pixels give only a
+  lower bound ``y_p <= (A x)_p`` and enter as the one-sided residual ``min(A x - y, 0)``.
+* ``rho`` the robust loss (``"l2"``, ``"huber"`` or ``"cauchy"``), written as a residual
+  ``sign(r) sqrt(2 rho(r))`` (Triggs et al.'s square-rooted robust residual) so that
+  Gauss-Newton applies unchanged; near ``r = 0`` it is ``r`` itself (double ``where``).
+* ``E`` the seam-aware 4-neighbour graph of the cube's texels (:func:`edge_pairs`): its
+  quadratic form is the graph Laplacian, so directions never seen (behind the ball) are
+  filled by harmonic interpolation, not invented. ``phi`` is quadratic (``"smooth"``) or
+  Huber (``"tv"``, edge-preserving: suns stay sharp). ``s_x`` is the map's radiance scale.
+* ``lam`` is chosen by the discrepancy principle (Morozov): the smallest-regret ``lam``
+  with ``chi^2(lam) = sum_p (A x_lam - y)_p^2 / sigma_p^2 = N`` (secant search in log-log,
+  warm-started), or given.
+
+Positivity by parameterisation: ``x = tau softplus(D z / tau)``, with ``D`` the Jacobi
+scaling (``D_j = sqrt(c / h_j)`` for ``h_j`` a diagonal majoriser of ``A^T W A + lam L``),
+so the Gauss-Newton matrix in ``z`` has diagonal ``~c``. The scaling is the
+preconditioner (optimistix passes none to lineax); ``c`` grows with the problem size
+because lineax's CG declares breakdown (NaN) when ``p^T A p < 200 eps n gamma`` -- the
+float32 NaN trap of the issue: with the diagonal at ``c = n`` only directions with
+relative eigenvalue under ``2e-4`` trip it.
+
+Solvers: optimistix ``LevenbergMarquardt`` or ``GaussNewton`` with the matrix-free
+``lineax.Normal(lineax.CG(...))`` (Jacobian-vector products by ``jax.linearize``, the
+transpose by ``jax.linear_transpose``), the whole solve under one ``jax.jit``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Bool, Float, Int
+
+from ..errors import ConvergenceError, PhotoError
+from ..maps.cubemap import CubeMap, padded_faces
+from .model import ProbeOperator, ProbeSamples, apply_operator, probe_operator
+
+# --------------------------------------------------------------------------------------
+# Data
+
+
+class ProbeData(eqx.Module):
+    """Observations of the ball pixels: the rows of the least-squares problem.
+
+    ``value``: (P, 3) linear radiance of each pixel (for censored entries: the clip level,
+    a lower bound); ``sigma``: (P, 3) noise standard deviation; ``censored``: (P, 3) True
+    where the pixel was clipped. ``samples`` holds the geometry (:class:`ProbeSamples`).
+    """
+
+    samples: ProbeSamples
+    value: Float[Array, "P 3"]
+    sigma: Float[Array, "P 3"]
+    censored: Bool[Array, "P 3"]
+
+
+# --------------------------------------------------------------------------------------
+# Seam-aware neighbour graph of the cube's texels
+
+
+@functools.lru_cache(maxsize=16)
+def _edge_pairs_np(size: int) -> np.ndarray:
+    n = 6 * size * size
+    # Non-corner border texels of the padded faces are exact copies of the neighbouring
+    # face's edge texel, so padding a map of texel indices gives the neighbours across seams.
+    with jax.ensure_compile_time_eval():
+        ids = jnp.arange(n, dtype=jnp.float32).reshape(6, size, size, 1)
+        pad = np.asarray(padded_faces(ids))[..., 0].round().astype(np.int64)
+    own = pad[:, 1:-1, 1:-1]
+    nbrs = [pad[:, 1:-1, 2:], pad[:, 1:-1, :-2], pad[:, 2:, 1:-1], pad[:, :-2, 1:-1]]
+    pairs = np.concatenate([np.stack([own.ravel(), nb.ravel()], -1) for nb in nbrs])
+    pairs = np.sort(pairs, axis=1)
+    pairs = np.unique(pairs, axis=0)
+    return pairs.astype(np.int32)
+
+
+def edge_pairs(size: int) -> Int[Array, "E 2"]:
+    """Unique pairs of 4-neighbour texels (flat indices into (6*S*S)), across seams too.
+
+    Every texel has exactly 4 neighbours, so there are ``12 S^2`` pairs.
+    """
+    return jnp.asarray(_edge_pairs_np(size))
+
+
+def edge_differences(x: Float[Array, "6 S S C"]) -> Float[Array, "E C"]:
+    """``x_i - x_j`` over :func:`edge_pairs`; ``|D x|^2 = x^T L x`` with ``L`` the graph Laplacian."""
+    size, chans = x.shape[1], x.shape[3]
+    pairs = edge_pairs(size)
+    flat = x.reshape(-1, chans)
+    return flat[pairs[:, 0]] - flat[pairs[:, 1]]
+
+
+# --------------------------------------------------------------------------------------
+# Robust residuals and positivity
+
+
+def robust_residual(r: Float[Array, "..."], loss: str, delta: float) -> Float[Array, "..."]:
+    """``sign(r) sqrt(2 rho(r))`` for ``rho`` = l2 (``r^2 / 2``), Huber or Cauchy at scale ``delta``.
+
+    Huber: ``r`` for ``|r| <= delta``, else ``sign(r) sqrt(2 delta |r| - delta^2)`` (C1).
+    Cauchy: ``sign(r) delta sqrt(log(1 + (r / delta)^2))``, taken as ``r`` near 0 where
+    the square root's derivative would be 0 * inf.
+    """
+    if loss == "l2":
+        return r
+    a = jnp.abs(r)
+    if loss == "huber":
+        big = a > delta
+        safe = jnp.where(big, a, delta)
+        return jnp.where(big, jnp.sign(r) * jnp.sqrt(2.0 * delta * safe - delta * delta), r)
+    if loss == "cauchy":
+        small = a < 1e-4 * delta
+        safe = jnp.where(small, delta, r)
+        val = jnp.sign(safe) * delta * jnp.sqrt(jnp.log1p((safe / delta) ** 2))
+        return jnp.where(small, r, val)
+    raise ValueError(f"unknown loss {loss!r}; use 'l2', 'huber' or 'cauchy'")
+
+
+def _positive(v, tau):
+    """``tau softplus(v / tau)``: positive, ``~v`` for ``v >> tau``, smooth everywhere."""
+    return tau * jax.nn.softplus(v / tau)
+
+
+def _positive_inverse(x, tau):
+    """Inverse of :func:`_positive` for ``x > 0`` (``x`` is floored at ``tau * 1e-3``)."""
+    u = jnp.maximum(x, 1e-3 * tau) / tau
+    # log(expm1(u)) without overflow for large u.
+    return tau * jnp.where(u > 20.0, u, jnp.log(jnp.expm1(jnp.minimum(u, 20.0))))
+
+
+# --------------------------------------------------------------------------------------
+# A conjugate-gradient solver for lineax with a relative stopping rule
+
+
+class RelativeCG(lx.AbstractLinearSolver):
+    """CG for positive semi-definite operators, stopping at ``|r| <= rtol |b|`` (2-norms).
+
+    A drop-in ``lineax`` solver (use it as ``lineax.Normal(RelativeCG(...))`` inside
+    optimistix). It differs from ``lineax.CG`` where that one fails on this problem:
+    lineax tests each element against ``atol + rtol |b_i|`` (never met where ``b_i = 0``,
+    e.g. texels nobody sees) and returns NaN when ``p^T A p < 200 eps n gamma``, which in
+    float32 for n ~ 1e5 unknowns trips on ordinary steps (the issue's "CG produced NaN
+    inside LM"). Here a non-positive curvature ``p^T A p <= 0`` simply ends the
+    iteration with the iterate reached, and reaching ``max_steps`` is not a failure:
+    the step is an inexact Newton step whose quality LM's trust region judges.
+    """
+
+    rtol: float
+    max_steps: int
+
+    def init(self, operator, options):
+        del options
+        return lx.linearise(operator)
+
+    def compute(self, state, vector, options):
+        del options
+        from jax.flatten_util import ravel_pytree
+
+        b, unravel = ravel_pytree(vector)
+
+        def mv(v):
+            return ravel_pytree(state.mv(unravel(v)))[0]
+
+        bb = jnp.dot(b, b)
+        stop = jnp.square(self.rtol) * bb
+
+        def cond(c):
+            _, _, _, rr, k, broke = c
+            return (k < self.max_steps) & (rr > stop) & (~broke)
+
+        def body(c):
+            x, r, p, rr, k, _ = c
+            ap = mv(p)
+            pap = jnp.dot(p, ap)
+            ok = pap > 0
+            alpha = jnp.where(ok, rr / jnp.where(ok, pap, 1.0), 0.0)
+            x = x + alpha * p
+            r = r - alpha * ap
+            rr_new = jnp.dot(r, r)
+            beta = jnp.where(rr > 0, rr_new / jnp.where(rr > 0, rr, 1.0), 0.0)
+            p = r + beta * p
+            return x, r, p, rr_new, k + 1, ~ok
+
+        init = (jnp.zeros_like(b), b, b, bb, jnp.array(0), jnp.array(False))
+        x, _, _, _, k, _ = jax.lax.while_loop(cond, body, init)
+        return unravel(x), lx.RESULTS.successful, {"num_steps": k, "max_steps": self.max_steps}
+
+    def transpose(self, state, options):
+        return state.transpose(), options
+
+    def conj(self, state, options):
+        return lx.conj(state), options
+
+    def assume_full_rank(self):
+        return False
+
+
+# --------------------------------------------------------------------------------------
+# The residual function and one solve at a fixed prior weight
+
+
+class _Config(NamedTuple):
+    """Static choices of one solve (hashable: part of the jit cache key)."""
+
+    solver: str = "gn"
+    loss: str = "huber"
+    delta: float = 3.0
+    prior: str = "smooth"
+    prior_delta: float = 0.05
+    positivity: bool = True
+    max_steps: int = 10
+    cg_steps: int = 100
+    cg_rtol: float = 1e-3
+    linear: str = "relcg"
+    # Termination (optimistix's Cauchy test on the accepted step, RMS norm): residuals
+    # are in units of the noise and z is dimensionless (~1), so atol = 5e-2 means "the
+    # step moved the residuals by 5 % of the noise (RMS)"; a linear problem's remaining
+    # error is then about cg_rtol times that. (float32 rounding alone moves them ~1 %.)
+    rtol: float = 1e-3
+    atol: float = 5e-2
+    progress: bool = False
+
+
+class _Args(eqx.Module):
+    op: ProbeOperator
+    value: Float[Array, "P 3"]
+    sigma: Float[Array, "P 3"]
+    censored: Bool[Array, "P 3"]
+    scale: Float[Array, "6 S S 3"]  # Jacobi scaling D (x = positive(D z))
+    lam: Float[Array, ""]
+    tau: Float[Array, ""]
+    map_scale: Float[Array, ""]
+
+
+def _map_from_z(z, args: _Args, cfg: _Config):
+    v = args.scale * z
+    return _positive(v, args.tau) if cfg.positivity else v
+
+
+def _data_residual(x, args: _Args):
+    """Whitened residual ``(A x - y) / sigma``, one-sided where censored."""
+    r = (apply_operator(args.op, x) - args.value) / args.sigma
+    return jnp.where(args.censored, jnp.minimum(r, 0.0), r)
+
+
+def _prior_residual(x, args: _Args, cfg: _Config):
+    d = edge_differences(x) / args.map_scale
+    if cfg.prior == "tv":
+        d = robust_residual(d, "huber", cfg.prior_delta)
+    elif cfg.prior != "smooth":
+        raise ValueError(f"unknown prior {cfg.prior!r}; use 'smooth' or 'tv'")
+    return jnp.sqrt(args.lam) * d
+
+
+def _residuals(z, args: _Args, cfg: _Config):
+    x = _map_from_z(z, args, cfg)
+    r = robust_residual(_data_residual(x, args), cfg.loss, cfg.delta)
+    return (r, _prior_residual(x, args, cfg))
+
+
+def _diag_majoriser(op: ProbeOperator, sigma) -> Float[Array, "6 S S 3"]:
+    """Diagonal of ``A^T W A`` with ``W = 1 / sigma^2``: ``sum_p w_p A_pj^2`` (exact,
+    from the sparse entries; one segment sum)."""
+    w = 1.0 / jnp.square(sigma)
+    contrib = jnp.square(op.vals) * w[op.rows]
+    n = 6 * op.size * op.size
+    return jax.ops.segment_sum(contrib, op.cols, num_segments=n).reshape(6, op.size, op.size, 3)
+
+
+def _make_solver(cfg: _Config):
+    if cfg.linear == "relcg":
+        linear = lx.Normal(RelativeCG(rtol=cfg.cg_rtol, max_steps=cfg.cg_steps))
+    elif cfg.linear == "cg":
+        # lineax's own CG, truncated (no tolerance test, which it could not meet).
+        linear = lx.Normal(lx.CG(rtol=0.0, atol=0.0, max_steps=cfg.cg_steps))
+    elif cfg.linear == "qr":
+        linear = lx.QR()  # dense: materialises the Jacobian (for comparison only)
+    else:
+        raise ValueError(f"unknown linear solver {cfg.linear!r}")
+    verbose = _progress_printer if cfg.progress else False
+    if cfg.solver == "lm":
+        return optx.LevenbergMarquardt(rtol=cfg.rtol, atol=cfg.atol, norm=optx.rms_norm, linear_solver=linear, verbose=verbose)
+    if cfg.solver == "gn":
+        return optx.GaussNewton(rtol=cfg.rtol, atol=cfg.atol, norm=optx.rms_norm, linear_solver=linear, verbose=verbose)
+    raise ValueError(f"unknown solver {cfg.solver!r}; use 'lm' or 'gn'")
+
+
+def _progress_printer(**kwargs):
+    """optimistix ``verbose`` callback: step, loss and step size (not the huge ``y``)."""
+    keep = ("num_steps", "loss_this_step", "step_size")
+    names = [kwargs[k][0] for k in keep if k in kwargs]
+    vals = [kwargs[k][1] for k in keep if k in kwargs]
+    if names:
+        jax.debug.print("fit: " + ", ".join(n + " {}" for n in names), *vals)
+
+
+class SolveStats(NamedTuple):
+    """Outcome of one solve at a fixed prior weight."""
+
+    steps: Int[Array, ""]
+    result_ok: Bool[Array, ""]
+    chi2: Float[Array, ""]
+    num_data: Float[Array, ""]
+    loss: Float[Array, ""]
+    finite: Bool[Array, ""]
+
+
+def _loss(z, args, cfg):
+    res = _residuals(z, args, cfg)
+    return 0.5 * (jnp.sum(jnp.square(res[0])) + jnp.sum(jnp.square(res[1])))
+
+
+def _stats(z, args, cfg, steps, ok):
+    x = _map_from_z(z, args, cfg)
+    r = _data_residual(x, args)
+    active = (~args.censored) | (r < 0)
+    chi2 = jnp.sum(jnp.where(active, r * r, 0.0))
+    num = jnp.sum(active).astype(jnp.float32)
+    loss = _loss(z, args, cfg)
+    finite = jnp.all(jnp.isfinite(z)) & jnp.isfinite(loss)
+    return SolveStats(steps, ok, chi2, num, loss, finite)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _solve_jit(z0, args: _Args, cfg: _Config):
+    fn = lambda z, a: _residuals(z, a, cfg)  # noqa: E731
+    sol = optx.least_squares(fn, _make_solver(cfg), z0, args, max_steps=cfg.max_steps, throw=False)
+    ok = sol.result == optx.RESULTS.successful
+    return sol.value, _stats(sol.value, args, cfg, sol.stats["num_steps"], ok)
+
+
+def map_scale(value, censored, reflectance) -> Float[Array, ""]:
+    """Typical radiance of the map: median of value / reflectance over uncensored pixels
+    (the clip level when every pixel is censored; 1 when nothing is positive)."""
+    ratio = value / jnp.maximum(reflectance, 1e-6)
+    med = jnp.nanmedian(jnp.where(censored, jnp.nan, ratio))
+    alt = jnp.nanmax(jnp.where(censored, ratio, jnp.nan))
+    med = jnp.where(jnp.isfinite(med) & (med > 0), med, alt)
+    return jnp.where(jnp.isfinite(med) & (med > 0), med, 1.0)
+
+
+class Problem(NamedTuple):
+    """Everything a solve at one face size needs (built by :func:`make_problem`)."""
+
+    op: ProbeOperator
+    value: Float[Array, "P 3"]
+    sigma: Float[Array, "P 3"]
+    censored: Bool[Array, "P 3"]
+    h_data: Float[Array, "6 S S 3"]
+    map_scale: Float[Array, ""]
+
+    @property
+    def size(self) -> int:
+        return self.op.size
+
+    def args(self, lam) -> _Args:
+        """Solver arguments at prior weight ``lam``: the Jacobi scaling makes the
+        Gauss-Newton matrix's diagonal uniform (``z`` is dimensionless, ~1)."""
+        lam = jnp.asarray(lam, jnp.float32)
+        h = self.h_data + lam * 4.0 / jnp.square(self.map_scale)
+        h_mean = jnp.mean(h)
+        scale = self.map_scale * jnp.sqrt(h_mean / jnp.maximum(h, 1e-12 * h_mean))
+        return _Args(self.op, self.value, self.sigma, self.censored, scale, lam, 1e-3 * self.map_scale, self.map_scale)
+
+
+def make_problem(data: ProbeData, size: int) -> Problem:
+    """Build the sparse operator for face ``size`` and the solver's fixed arrays."""
+    op = probe_operator(data.samples, size)
+    refl = jnp.mean(data.samples.reflectance, axis=1)
+    return Problem(op, data.value, data.sigma, data.censored, _diag_majoriser(op, data.sigma),
+                   map_scale(data.value, data.censored, refl))
+
+
+def _z_from_x(x, args: _Args, positivity: bool):
+    v = _positive_inverse(x, args.tau) if positivity else x
+    return v / args.scale
+
+
+class MapFit(NamedTuple):
+    """A fitted map and how it was obtained (see :func:`fit_map`)."""
+
+    cube: CubeMap
+    prior_weight: float
+    chi2: float
+    num_data: int
+    steps: int
+    solves: int
+    history: list
+    converged: bool
+
+
+def fit_map(
+    data: ProbeData | Problem,
+    size: int | None = None,
+    *,
+    prior_weight: float | str = "auto",
+    solver: str = "gn",
+    loss: str = "huber",
+    delta: float = 3.0,
+    prior: str = "smooth",
+    positivity: bool = True,
+    max_steps: int = 10,
+    cg_steps: int = 100,
+    cg_rtol: float = 1e-3,
+    linear: str = "relcg",
+    x0: CubeMap | None = None,
+    lam_range: tuple[float, float] = (1e-6, 1e3),
+    max_solves: int = 6,
+    progress: bool = False,
+    raise_on_failure: bool = True,
+) -> MapFit:
+    """Fit cube texels of face ``size`` to ``data`` (module doc for the objective).
+
+    ``prior_weight``: a number (``lam``, dimensionless: the prior is written in units of
+    the map's radiance scale and the data in units of the noise) or ``"auto"``, the
+    discrepancy principle ``chi^2 = N`` searched over ``lam_range`` (at most
+    ``max_solves`` warm-started solves). ``solver``: ``"gn"`` (Gauss-Newton) or
+    ``"lm"`` (Levenberg-Marquardt), both matrix-free (``linear="relcg"``:
+    :class:`RelativeCG`, ``"cg"``: lineax's CG, ``"qr"``: dense QR). Raises
+    :class:`ConvergenceError`, stating the residual reached, when a solve produces
+    non-finite values or ends far from the data, unless ``raise_on_failure`` is False.
+    """
+    prob = data if isinstance(data, Problem) else make_problem(data, size)
+    size = prob.size
+    cfg = _Config(
+        solver=solver, loss=loss, delta=float(delta), prior=prior, positivity=bool(positivity),
+        max_steps=int(max_steps), cg_steps=int(cg_steps), cg_rtol=float(cg_rtol), linear=linear, progress=bool(progress),
+    )
+    x_init = jnp.full((6, size, size, 3), 1.0, jnp.float32) * prob.map_scale if x0 is None else jnp.asarray(x0.faces, jnp.float32)
+    history = []
+    cfg_linear = cfg._replace(positivity=False)
+
+    def run(lam, x_start, c=cfg_linear):
+        args = prob.args(lam)
+        z, st = _solve_jit(_z_from_x(x_start, args, c.positivity), args, c)
+        x = _map_from_z(z, args, c)
+        rec = {
+            "prior_weight": float(lam), "chi2": float(st.chi2), "num_data": int(st.num_data), "steps": int(st.steps),
+            "converged": bool(st.result_ok), "finite": bool(st.finite), "loss": float(st.loss),
+            "positivity": c.positivity, "loss_fn": c.loss,
+        }
+        history.append(rec)
+        return x, rec
+
+    # Stage 1, without the positivity constraint: the (robust, censored) problem is
+    # piecewise linear and Gauss-Newton converges in a few steps; the prior weight is
+    # searched here. Stage 2 starts from it, clamped positive: starting the softplus
+    # parameterisation far away instead leaves texels stuck on its flat side.
+    if cfg.loss != "l2" and x0 is None:
+        # A robust loss's square-rooted residual is nearly flat for residuals far beyond
+        # delta, so Gauss-Newton started from a flat map creeps; start it from the
+        # least-squares fit (which is what IRLS does on its first pass).
+        lam0 = prior_weight if not isinstance(prior_weight, str) else min(max(1e-2, lam_range[0]), lam_range[1])
+        x_init, _ = run(float(lam0), x_init, cfg_linear._replace(loss="l2"))
+    if isinstance(prior_weight, str):
+        if prior_weight != "auto":
+            raise ValueError(f"prior_weight must be a number or 'auto'; got {prior_weight!r}")
+        x_fit, rec = _discrepancy_search(run, x_init, lam_range, max_solves)
+    else:
+        x_fit, rec = run(float(prior_weight), x_init)
+    if positivity and rec["finite"] and float(jnp.min(x_fit)) < 0.0:
+        floor = 1e-3 * float(prob.map_scale)
+        x_fit, rec = run(rec["prior_weight"], jnp.maximum(x_fit, floor), cfg)
+
+    per_datum = rec["chi2"] / max(rec["num_data"], 1)
+    if raise_on_failure and not (rec["finite"] and np.isfinite(rec["chi2"])):
+        raise ConvergenceError(
+            f"the fit did not converge: non-finite values after {rec['steps']} steps "
+            f"(chi^2 per datum reached {per_datum:.4g})"
+        )
+    if raise_on_failure and per_datum > 1e4:
+        raise ConvergenceError(
+            f"the fit did not converge in {rec['steps']} steps: chi^2 per datum reached {per_datum:.4g} "
+            "(about 1 expected); the ball model, the sphere or the exposure does not fit the photo"
+        )
+    return MapFit(
+        cube=CubeMap(x_fit), prior_weight=rec["prior_weight"], chi2=rec["chi2"], num_data=rec["num_data"],
+        steps=sum(h["steps"] for h in history), solves=len(history), history=history, converged=rec["converged"],
+    )
+
+
+def _discrepancy_search(run, x_init, lam_range, max_solves):
+    """Morozov's discrepancy principle: ``lam`` with ``chi^2(lam) = N``.
+
+    ``chi^2`` grows monotonically with ``lam``; a secant search on ``log chi^2`` against
+    ``log lam`` (slope clamped to [0.05, 2]), each solve warm-started from the last,
+    stopping within 20 % of the target or at a bound of ``lam_range``.
+    """
+    lo, hi = math.log(lam_range[0]), math.log(lam_range[1])
+    log_lam = min(max(math.log(1e-2), lo), hi)
+    x_cur, rec = run(math.exp(log_lam), x_init)
+    target = math.log(max(rec["num_data"], 1))
+    pts = [(log_lam, math.log(max(rec["chi2"], 1e-30)))]
+    best = (x_cur, rec)
+
+    def miss(r):
+        return abs(math.log(max(r["chi2"], 1e-30)) - target) if r["finite"] else math.inf
+
+    for _ in range(max_solves - 1):
+        err = pts[-1][1] - target
+        if not rec["finite"] or abs(err) < math.log(1.2):
+            break
+        if len(pts) == 1:
+            new = log_lam - 1.5 * err
+        else:
+            (l0, c0), (l1, c1) = pts[-2], pts[-1]
+            slope = (c1 - c0) / (l1 - l0) if l1 != l0 else 0.5
+            new = l1 - err / min(max(slope, 0.05), 2.0)
+        new = min(max(new, lo), hi)
+        if abs(new - pts[-1][0]) < 1e-3:
+            break  # pinned at a bound of lam_range
+        log_lam = new
+        x_cur, rec = run(math.exp(log_lam), x_cur)
+        pts.append((log_lam, math.log(max(rec["chi2"], 1e-30))))
+        if miss(rec) <= miss(best[1]):
+            best = (x_cur, rec)
+    return best
+
+
+# --------------------------------------------------------------------------------------
+# The whole pipeline: photos -> map, uncertainty, report
+
+
+class FitResult(NamedTuple):
+    """Result of :func:`fit_probe`: ``map`` (CubeMap, camera frame: +Z toward the camera,
+    +Y up), ``uncertainty`` (CubeMap of per-texel std, same units), ``residual`` (H, W, 3)
+    model minus photo on the used ball pixels (NaN elsewhere; at the working resolution),
+    ``report`` (JSON-serialisable dict)."""
+
+    map: CubeMap
+    uncertainty: CubeMap | None
+    residual: np.ndarray
+    report: dict
+
+
+def _as_photo(p, response, clip_level, exposure_time=None):
+    from .photo import Photo, load_photo
+
+    if isinstance(p, Photo):
+        return p
+    if isinstance(p, (str, bytes)) or hasattr(p, "__fspath__"):
+        return load_photo(p, response=response, clip_level=clip_level, exposure_time=exposure_time)
+    raise PhotoError(f"cannot use {type(p).__name__} as a photo: give a path or an envmap_jax.inverse.Photo")
+
+
+def fit_probe(
+    photos,
+    *,
+    size: int | str = "auto",
+    sphere="auto",
+    fov: float | None = None,
+    orthographic: bool | None = None,
+    ball="chrome",
+    exposure_times=None,
+    response="srgb",
+    clip_level: float = 0.98,
+    rotation=None,
+    prior: str = "smooth",
+    prior_weight: float | str = "auto",
+    loss: str = "huber",
+    solver: str = "gn",
+    spp: int = 2,
+    margin: float | None = None,
+    max_radius: int = 192,
+    pixels_per_texel: float = 8.0,
+    model_error: float = 0.0,
+    uncertainty: bool = True,
+    progress: bool = False,
+) -> FitResult:
+    """An HDR environment map from one photo (or one exposure-bracketed set) of a shiny ball.
+
+    ``photos``: a path / :class:`~envmap_jax.inverse.photo.Photo`, or a list of them
+    (several are merged as brackets of one view: same size, known exposure times).
+    ``sphere``: ``"auto"`` (:func:`~envmap_jax.inverse.detect.detect_sphere`) or
+    ``(cx, cy, r)`` in pixels. ``fov``: vertical field of view in degrees (perspective);
+    otherwise (or with ``orthographic=True``) the camera is taken as far away. ``ball``:
+    ``"chrome"`` (default, Mitsuba's Cr Fresnel), ``"mirror"``, another conductor preset,
+    ``NAME*SCALE`` for a tint, or a :class:`~envmap_jax.inverse.model.Ball`. ``size``: cube
+    face size or ``"auto"`` (``pixels_per_texel`` ball pixels per texel, power of two).
+    The photo is box-reduced so the ball radius is at most ``max_radius`` pixels.
+    ``model_error``: relative error added in quadrature to the noise (e.g. 0.02 for real
+    photos, whose ball is not an ideal sphere). ``rotation``: (3, 3) camera-to-map rotation.
+
+    Raises :class:`PhotoError`, :class:`~envmap_jax.errors.SphereNotFoundError` or
+    :class:`ConvergenceError` (never returns a silently wrong map).
+    """
+    import jax.numpy as jnp
+
+    from .detect import detect_sphere
+    from .model import ProbeView, SphereCircle, ball_samples, choose_cube_size, parse_ball
+    from .photo import downsample_photo, merge_brackets
+    from .uncertainty import posterior_std
+
+    t_start = time.perf_counter()
+    plist = list(photos) if isinstance(photos, (list, tuple)) else [photos]
+    if not plist:
+        raise PhotoError("no photo given")
+    loaded = [_as_photo(p, response, clip_level) for p in plist]
+    if len({ph.linear.shape for ph in loaded}) > 1:
+        raise PhotoError(
+            "photos of different sizes cannot be solved together: "
+            + ", ".join(f"{ph.source} is {ph.width}x{ph.height}" for ph in loaded)
+        )
+    photo = loaded[0] if len(loaded) == 1 else merge_brackets(loaded, exposure_times)
+    if bool(np.all(np.asarray(photo.clipped))):
+        raise PhotoError(f"every pixel of {photo.source} is clipped: there is nothing to fit (use a shorter exposure)")
+
+    report: dict[str, Any] = {"photos": [ph.source for ph in loaded], "merged_brackets": len(loaded) > 1,
+                              "photo_size": [photo.width, photo.height]}
+    detection = None
+    if isinstance(sphere, str):
+        if sphere != "auto":
+            raise ValueError(f"sphere must be 'auto' or (cx, cy, r); got {sphere!r}")
+        detection = detect_sphere(np.asarray(photo.linear), linear=True)
+        circle = detection.circle
+        report["sphere"] = {"source": "detected", **detection.to_dict()}
+    else:
+        circle = SphereCircle(*(float(v) for v in sphere))
+        report["sphere"] = {"source": "given", "cx": circle.cx, "cy": circle.cy, "r": circle.r}
+    if orthographic is None:
+        orthographic = fov is None
+    if not orthographic and fov is None:
+        raise ValueError("a perspective fit needs the field of view (fov)")
+
+    factor = max(1, int(math.ceil(circle.r / max_radius)))
+    work = downsample_photo(photo, factor)
+    sc = 1.0 / factor
+    wcircle = SphereCircle(float(circle.cx) * sc, float(circle.cy) * sc, float(circle.r) * sc)
+    rim = None if detection is None else np.asarray(detection.rim, np.float64) * sc
+    view = ProbeView(int(work.width), int(work.height), wcircle, None if orthographic else float(fov), rim,
+                     None if rotation is None else np.asarray(rotation, np.float64))
+    ball_obj = parse_ball(ball)
+    if margin is None:
+        margin = 1.0 if detection is not None else 0.5
+    samples = ball_samples(view, ball_obj, spp=spp, margin=margin)
+    pix = np.asarray(samples.pixel)
+    lin = np.asarray(work.linear).reshape(-1, 3)[pix]
+    sig = np.asarray(work.sigma).reshape(-1, 3)[pix]
+    cen = np.asarray(work.clipped).reshape(-1, 3)[pix]
+    if cen.all():
+        raise PhotoError(f"every pixel on the ball in {photo.source} is clipped: there is nothing to fit")
+    sig = np.sqrt(sig.astype(np.float64) ** 2 + (model_error * lin.astype(np.float64)) ** 2)
+    sig = np.maximum(sig, 1e-4 * max(float(np.median(lin[~cen])) if (~cen).any() else 1.0, 1e-12)).astype(np.float32)
+    data = ProbeData(samples, jnp.asarray(lin), jnp.asarray(sig), jnp.asarray(cen))
+    size_auto = choose_cube_size(samples.num_pixels, pixels_per_texel)
+    face = size_auto if size == "auto" else int(size)
+    report["model"] = {
+        "camera": "orthographic" if orthographic else f"perspective fov {float(fov):g} deg", "ball": ball_obj.name,
+        "ball_kind": ball_obj.kind, "tint": [float(v) for v in np.asarray(ball_obj.tint)], "map": "cube",
+        "face_size": face, "face_size_auto": size_auto, "size_rule": f"largest power of two with >= {pixels_per_texel:g} ball pixels per texel",
+        "working_downsample": factor, "ball_pixels": samples.num_pixels, "samples_per_pixel": spp * spp,
+        "clipped_fraction": float(cen.mean()), "loss": loss, "prior": prior, "solver": solver,
+    }
+    report["noise_estimate"] = {"median_sigma": float(np.median(sig)), "relative": float(np.median(sig) / max(float(np.median(lin)), 1e-12)),
+                                "model_error": model_error}
+    t_prep = time.perf_counter()
+    prob = make_problem(data, face)
+    fit = fit_map(prob, prior_weight=prior_weight, solver=solver, loss=loss, prior=prior, progress=progress)
+    t_fit = time.perf_counter()
+    std, method = (None, None)
+    if uncertainty:
+        std, method = posterior_std(prob, fit.cube, fit.prior_weight, loss=loss)
+    t_unc = time.perf_counter()
+    model_val = np.asarray(apply_operator(prob.op, fit.cube.faces))
+    resid = np.full((work.height * work.width, 3), np.nan, np.float32)
+    resid[pix] = model_val - lin
+    resid = resid.reshape(work.height, work.width, 3)
+    r_w = (model_val - lin) / sig
+    active = (~cen) | (r_w < 0)
+    report["prior_weight"] = {"value": fit.prior_weight, "rule": "discrepancy principle chi2 = N" if prior_weight == "auto" else "given"}
+    report["solve"] = {"iterations": fit.steps, "solves": fit.solves, "converged": fit.converged, "history": fit.history}
+    report["residual"] = {"chi2_per_datum": float(np.sum(np.where(active, r_w**2, 0)) / max(active.sum(), 1)),
+                          "rms_relative": float(np.sqrt(np.mean(np.square((model_val - lin)[~cen]))) / max(float(np.mean(lin[~cen])), 1e-12)) if (~cen).any() else None,
+                          "censored_violations": int(np.sum(cen & (r_w < -3)))}
+    report["uncertainty"] = {"method": method}
+    report["time_s"] = {"prepare": t_prep - t_start, "solve": t_fit - t_prep, "uncertainty": t_unc - t_fit, "total": t_unc - t_start}
+    return FitResult(fit.cube, std, resid, report)
+
+
+def demo_fit(size: int = 256, face: int = 16, noise: float = 0.01, seed: int = 0, fov: float = 20.0,
+             out: str | None = None) -> dict:
+    """The whole pipeline on the built-in procedural scene (no inverse crime).
+
+    A ``size`` x ``size`` 8-bit sRGB photo of a chrome ball (perspective, ``fov``) is
+    rendered from the *analytic* scene (:func:`~envmap_jax.maps.procedural.sky_radiance`,
+    4 x 4 samples per pixel, Mitsuba's Cr Fresnel), with Gaussian noise of ``noise``
+    (code units) and clipping at 1 (the sun and lamps saturate). It is then detected, fitted
+    (face ``face``) and compared with the area-correct rasterisation of the same scene over
+    the texels the photo sees. Returns a dict of errors and the fit report. With ``out``
+    (a folder), also writes the photo (``fit_photo.png``), the fitted map, the true map,
+    the uncertainty map (cube EXRs) and the residual image there.
+    """
+    import jax.numpy as jnp
+
+    from ..maps.procedural import default_sky, procedural_sky, sky_radiance
+    from .model import ProbeView, SphereCircle, parse_ball, sample_geometry, sphere_centre
+    from .photo import photo_from_array
+
+    t0 = time.perf_counter()
+    sky = default_sky()
+    ball = parse_ball("chrome")
+    r_img = 0.42 * size
+    view = ProbeView(size, size, SphereCircle(size / 2, size / 2, r_img), fov)
+    k = 4
+    offs = (np.arange(k) + 0.5) / k
+    ox, oy = np.meshgrid(offs, offs)
+    jj, ii = np.meshgrid(np.arange(size), np.arange(size))
+    xs = jj[..., None] + ox.ravel()
+    ys = ii[..., None] + oy.ravel()
+    geo = sample_geometry(view, xs, ys)
+    dirs = np.asarray(geo.dirs, np.float64)
+    rad = sky_radiance(sky, dirs) * np.asarray(ball.reflectance(geo.cos), np.float64)
+    # Background: a dim grey wall so the outline has contrast.
+    rad = np.where(np.asarray(geo.hit)[..., None], rad, 0.05)
+    img = rad.mean(axis=2)
+    exposure = 0.25 / float(np.median(img[img > 0.06]))
+    rng = np.random.default_rng(seed)
+    enc = np.asarray(_encode_srgb(img * exposure))
+    code = np.clip(np.round((enc + noise * rng.standard_normal(enc.shape)) * 255.0) / 255.0, 0.0, 1.0)
+    photo = photo_from_array(code, hdr=False, source="demo")
+    res = fit_probe(photo, size=face, fov=fov, ball=ball, model_error=0.02)
+    truth = np.asarray(procedural_sky(face, sky=sky).faces, np.float64) * exposure
+    est = np.asarray(res.map.faces, np.float64)
+    std = np.asarray(res.uncertainty.faces, np.float64)
+    # Texels the photo determines: posterior std well below the map's scale.
+    seen = std < 0.1 * np.median(truth)
+    bright = truth > 0.9  # saturated in the photo: only a lower bound is known
+    ok = seen & ~bright
+    rel = np.abs(est - truth)[ok] / truth[ok]
+    log_rmse = float(np.sqrt(np.mean(np.square(np.log(est[ok] + 1e-6) - np.log(truth[ok] + 1e-6)))))
+    unseen_ratio = float(np.median(std[~seen]) / np.median(std[seen])) if (~seen).any() and seen.any() else None
+    if out is not None:
+        import os
+
+        from .. import io as _io
+        from ..maps import CubeMap
+
+        _io.write_image(os.path.join(out, "fit_photo.png"), _io.srgb_to_linear(code))
+        _io.write_envmap(os.path.join(out, "fit_map.exr"), res.map, layout="cube")
+        _io.write_envmap(os.path.join(out, "fit_truth.exr"), CubeMap(jnp.asarray(truth, jnp.float32)), layout="cube")
+        _io.write_envmap(os.path.join(out, "fit_uncertainty.exr"), res.uncertainty, layout="cube")
+        _io.write_image(os.path.join(out, "fit_residual.exr"), np.nan_to_num(np.asarray(res.residual), nan=0.0))
+    return {
+        "photo": [size, size], "face_size": face, "seen_fraction": float(seen.mean()),
+        "median_relative_error": float(np.median(rel)), "p90_relative_error": float(np.percentile(rel, 90)),
+        "log_rmse": log_rmse, "saturated_texels_lower_bound_ok": float(np.mean(est[bright & seen] >= 0.5)) if (bright & seen).any() else None,
+        "unseen_std_over_seen_std": unseen_ratio, "prior_weight": res.report["prior_weight"]["value"],
+        "iterations": res.report["solve"]["iterations"], "time_s": time.perf_counter() - t0,
+        "detected_sphere": res.report["sphere"],
+    }
+
+
+def _encode_srgb(x):
+    x = np.maximum(np.asarray(x, np.float64), 0.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.maximum(x, 0.0031308) ** (1 / 2.4) - 0.055)

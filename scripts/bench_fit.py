@@ -1,0 +1,215 @@
+"""Benchmark: fitting a cube map to a chrome-ball photo, speed against error.
+
+Same-model problem (the photo rendered from the map it is fitted with, noise-free, weighted
+as sigma = 1e-3 relative): a W^2 orthographic photo, a 6 x S^2 x 3 map. Solvers:
+  gn / lm          optimistix GaussNewton / LevenbergMarquardt, matrix-free
+                   (lineax.Normal(RelativeCG)), our default;
+  gn-lineaxcg      GaussNewton with lineax.Normal(lineax.CG) (truncated, fixed steps);
+  lm-dense         LevenbergMarquardt with dense QR (materialised Jacobian; small only);
+  lbfgs            optimistix LBFGS on the scalar loss;
+  adam             optax Adam (the peers' method), lr tuned over a small grid.
+Every solver sees the same Jacobi-scaled variables. Reported: compile time, time after
+compilation to reach each relative error level (over observed texels), final error.
+Writes results/bench_fit.json and results/bench_fit.png.
+
+    python scripts/bench_fit.py [--photo 512] [--size 64] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from envmap_jax.inverse import fit as F
+from envmap_jax.inverse.model import ProbeView, SphereCircle, ball_samples, parse_ball, render_samples
+from envmap_jax.maps.procedural import procedural_sky
+
+LEVELS = (1e-1, 1e-2, 1e-3, 1e-4)
+
+
+def problem(w, s):
+    truth = procedural_sky(s)
+    view = ProbeView(w, w, SphereCircle(w / 2, w / 2, w / 2 - 1))
+    smp = ball_samples(view, parse_ball("chrome"), spp=2)
+    y = render_samples(truth, smp)
+    sig = jnp.full_like(y, 1e-3) * jnp.median(y)
+    prob = F.make_problem(F.ProbeData(smp, y, sig, jnp.zeros(y.shape, bool)), s)
+    h = np.asarray(prob.h_data)
+    obs = h > 0.05 * np.median(h[h > 0])
+    xt = np.asarray(truth.faces)
+
+    def err(x):
+        x = np.asarray(x)
+        return float(np.linalg.norm((x - xt)[obs]) / np.linalg.norm(xt[obs]))
+
+    return prob, err
+
+
+def run_optx(prob, err, solver, linear, steps_list, lam=1e-6, cg_steps=100):
+    """Time (after compilation) and error after k outer steps, for k in steps_list."""
+    cfg = F._Config(solver=solver, loss="l2", positivity=False, linear=linear, cg_steps=cg_steps)
+    args = prob.args(lam)
+    z0 = F._z_from_x(jnp.full((6, prob.size, prob.size, 3), prob.map_scale), args, False)
+    traj, compile_s = [], None
+    for k in steps_list:
+        c = cfg._replace(max_steps=k)
+        t = time.perf_counter()
+        z, st = F._solve_jit(z0, args, c)
+        jax.block_until_ready(z)
+        tc = time.perf_counter() - t
+        t = time.perf_counter()
+        z, st = F._solve_jit(z0, args, c)
+        jax.block_until_ready(z)
+        dt = time.perf_counter() - t
+        compile_s = max(compile_s or 0.0, tc - dt)
+        traj.append((dt, err(F._map_from_z(z, args, c)), int(st.steps)))
+        if int(st.steps) < k:
+            break  # converged before k steps: more steps change nothing
+    return traj, compile_s
+
+
+def run_first_order(prob, err, kind, iters, lr=None, lam=1e-6, every=10):
+    cfg = F._Config(loss="l2", positivity=False)
+    args = prob.args(lam)
+    z0 = F._z_from_x(jnp.full((6, prob.size, prob.size, 3), prob.map_scale), args, False)
+    loss = lambda z: F._loss(z, args, cfg)  # noqa: E731
+    traj = []
+    if kind == "adam":
+        import optax
+
+        opt = optax.adam(lr)
+        state = opt.init(z0)
+
+        @jax.jit
+        def step(z, s):
+            for _ in range(every):
+                g = jax.grad(loss)(z)
+                u, s = opt.update(g, s)
+                z = optax.apply_updates(z, u)
+            return z, s
+
+        t = time.perf_counter()
+        jax.block_until_ready(step(z0, state))
+        compile_s = time.perf_counter() - t
+        z, s, elapsed = z0, state, 0.0
+        for i in range(iters // every):
+            t = time.perf_counter()
+            z, s = step(z, s)
+            jax.block_until_ready(z)
+            elapsed += time.perf_counter() - t
+            traj.append((elapsed, err(F._map_from_z(z, args, cfg)), (i + 1) * every))
+        return traj, compile_s
+    # LBFGS through optimistix: rerun with growing max_steps
+    compile_s = None
+    for k in iters:
+        solver = optx.LBFGS(rtol=1e-8, atol=1e-8)
+        fn = jax.jit(lambda z0: optx.minimise(lambda z, _: loss(z), solver, z0, max_steps=k, throw=False).value)
+        t = time.perf_counter()
+        jax.block_until_ready(fn(z0))
+        tc = time.perf_counter() - t
+        t = time.perf_counter()
+        z = fn(z0)
+        jax.block_until_ready(z)
+        dt = time.perf_counter() - t
+        compile_s = max(compile_s or 0.0, tc - dt)
+        traj.append((dt, err(F._map_from_z(z, args, cfg)), k))
+    return traj, compile_s
+
+
+def time_to(traj, level):
+    for t, e, _ in traj:
+        if e <= level:
+            return t
+    return None
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--photo", type=int, default=512)
+    ap.add_argument("--size", type=int, default=64)
+    ap.add_argument("--quick", action="store_true", help="fewer Adam iterations / solvers")
+    a = ap.parse_args()
+    results = {"device": str(jax.devices()[0]), "cores": os.cpu_count(), "problems": []}
+
+    rows = []
+    configs = [(a.photo, a.size), (128, 8)]
+    for w, s in configs:
+        prob, err = problem(w, s)
+        entry = {"photo": w, "face": s, "unknowns": 6 * s * s * 3, "pixels": prob.op.num_pixels, "solvers": {}}
+        methods = [("gn", "gn", "relcg"), ("lm", "lm", "relcg"), ("gn-lineaxcg", "gn", "cg")]
+        if s <= 8:
+            methods.append(("lm-dense", "lm", "qr"))
+        for name, solver, linear in methods:
+            steps = [1, 2, 3, 4, 6, 10] if linear != "qr" else [1, 2, 4, 8, 16]
+            traj, comp = run_optx(prob, err, solver, linear, steps, cg_steps=30 if linear == "cg" else 100)
+            entry["solvers"][name] = {"trajectory": traj, "compile_s": comp}
+        lb_iters = [10, 30, 100] if a.quick else [10, 30, 100, 300]
+        traj, comp = run_first_order(prob, err, "lbfgs", lb_iters)
+        entry["solvers"]["lbfgs"] = {"trajectory": traj, "compile_s": comp}
+        best = None
+        for lr in ([3e-1] if a.quick else [3e-2, 3e-1, 3.0]):
+            traj, comp = run_first_order(prob, err, "adam", 300 if a.quick else 1000, lr=lr)
+            if best is None or traj[-1][1] < best[0][-1][1]:
+                best = (traj, comp, lr)
+        entry["solvers"]["adam"] = {"trajectory": best[0], "compile_s": best[1], "lr": best[2]}
+        for name, v in entry["solvers"].items():
+            tr = v["trajectory"]
+            v["final_error"] = tr[-1][1]
+            v["final_time_s"] = tr[-1][0]
+            v["time_to"] = {f"{lv:g}": time_to(tr, lv) for lv in LEVELS}
+            rows.append((w, s, name, v["compile_s"], v["final_time_s"], v["final_error"], v["time_to"]))
+        results["problems"].append(entry)
+
+    print(f"{'photo':>5} {'face':>4} {'solver':<12} {'compile s':>9} {'time s':>8} {'final err':>10}  time to 1e-1/1e-2/1e-3/1e-4")
+    for w, s, name, c, t, e, tt in rows:
+        ts = " / ".join("-" if tt[k] is None else f"{tt[k]:.2f}" for k in tt)
+        print(f"{w:>5} {s:>4} {name:<12} {c or 0:>9.1f} {t:>8.2f} {e:>10.2e}  {ts}")
+    big = results["problems"][0]["solvers"]
+    gn_t = big["gn"]["time_to"]
+    adam_t = big["adam"]["time_to"]
+    lv = min((k for k in gn_t if gn_t[k] is not None and adam_t[k] is not None), key=float, default=None)
+    speedup = (adam_t[lv] / gn_t[lv]) if lv else None
+    bound = None
+    if speedup is None and gn_t.get("0.1") is not None:
+        # Adam never reached even 10 % error: its whole run over GN's time to 10 % is a lower bound.
+        bound = big["adam"]["final_time_s"] / gn_t["0.1"]
+    results["targets"] = {
+        "solve_time_s": {"target": 3.0, "measured_gn": big["gn"]["final_time_s"]},
+        "speedup_vs_adam": {"target": 10.0, "measured": speedup, "at_error": lv, "lower_bound_if_adam_never_reached_1e-1": bound,
+                            "adam_final_error": big["adam"]["final_error"], "gn_final_error": big["gn"]["final_error"]},
+        "compile_s": {"target": 20.0, "measured_gn": big["gn"]["compile_s"]},
+    }
+    print("targets:", json.dumps(results["targets"]))
+    os.makedirs("results", exist_ok=True)
+    with open("results/bench_fit.json", "w") as f:
+        json.dump(results, f, indent=1)
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, axes = plt.subplots(1, len(results["problems"]), figsize=(6 * len(results["problems"]), 4.5))
+        for ax, entry in zip(np.atleast_1d(axes), results["problems"]):
+            for name, v in entry["solvers"].items():
+                tr = np.asarray([(max(t, 1e-4), e) for t, e, _ in v["trajectory"]])
+                ax.loglog(tr[:, 0], tr[:, 1], "o-", label=name)
+            ax.set_xlabel("time after compilation (s)")
+            ax.set_ylabel("relative error (observed texels)")
+            ax.set_title(f"{entry['photo']}^2 photo -> 6x{entry['face']}^2 map")
+            ax.legend()
+        fig.tight_layout()
+        fig.savefig("results/bench_fit.png", dpi=110)
+    except Exception as exc:  # the plot is a convenience
+        print("plot skipped:", exc)
+
+
+if __name__ == "__main__":
+    main()

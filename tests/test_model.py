@@ -1,0 +1,115 @@
+"""The photo model: sparse operator vs lookup_cube, adjoint, geometry vs float64 closed forms."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envmap_jax.errors import MaterialError
+from envmap_jax.maps.cubemap import CubeMap
+from envmap_jax.inverse.model import (
+    ProbeView, SphereCircle, apply_operator, ball_samples, choose_cube_size, parse_ball, probe_operator,
+    render_samples, sample_geometry, sphere_from_rim,
+)
+
+
+@pytest.fixture(scope="module")
+def ortho_samples():
+    view = ProbeView(48, 40, SphereCircle(24.3, 19.6, 17.2))
+    return ball_samples(view, parse_ball("chrome"), spp=2)
+
+
+def test_operator_matches_lookup_cube(ortho_samples):
+    size = 5  # odd size: texel centres on the seams' neighbours, corners exercised
+    x = jax.random.uniform(jax.random.PRNGKey(0), (6, size, size, 3)) + 0.1
+    op = probe_operator(ortho_samples, size)
+    a = np.asarray(apply_operator(op, x))
+    b = np.asarray(render_samples(CubeMap(x), ortho_samples))
+    np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-6)
+
+
+def test_operator_adjoint_dot_product(ortho_samples):
+    op = probe_operator(ortho_samples, 4)
+    x = jax.random.normal(jax.random.PRNGKey(1), (6, 4, 4, 3))
+    u = jax.random.normal(jax.random.PRNGKey(2), (op.num_pixels, 3))
+    (atu,) = jax.linear_transpose(lambda v: apply_operator(op, v), x)(u)
+    lhs = float(jnp.sum(apply_operator(op, x) * u))
+    rhs = float(jnp.sum(x * atu))
+    assert abs(lhs - rhs) <= 1e-4 * (abs(lhs) + 1.0)
+
+
+def test_orthographic_geometry_closed_form():
+    view = ProbeView(64, 64, SphereCircle(32.0, 32.0, 30.0))
+    rng = np.random.default_rng(0)
+    x = rng.uniform(3, 61, 200)
+    y = rng.uniform(3, 61, 200)
+    g = sample_geometry(view, x, y)
+    a, b = (x - 32.0) / 30.0, (32.0 - y) / 30.0
+    inside = a * a + b * b <= 1
+    n = np.stack([a, b, np.sqrt(np.maximum(1 - a * a - b * b, 0))], -1)
+    r = 2 * n[:, 2:3] * n - np.array([0, 0, 1.0])
+    np.testing.assert_array_equal(np.asarray(g.hit), inside)
+    np.testing.assert_allclose(np.asarray(g.dirs)[inside], r[inside], atol=2e-5)
+    np.testing.assert_allclose(np.asarray(g.cos)[inside], n[inside, 2], atol=2e-5)
+    c = sample_geometry(view, np.array([32.0]), np.array([32.0]))
+    np.testing.assert_allclose(np.asarray(c.dirs)[0], [0, 0, 1], atol=1e-6)
+
+
+def test_perspective_geometry_against_float64_raytrace():
+    w, h, fov = 80, 60, 30.0
+    view = ProbeView(w, h, SphereCircle(47.0, 25.0, 12.0), fov)
+    rng = np.random.default_rng(1)
+    x, y = rng.uniform(35, 59, 300), rng.uniform(13, 37, 300)
+    g = sample_geometry(view, x, y)
+    # independent float64 ray trace against the sphere that sphere_from_rim places
+    f = (h / 2) / np.tan(np.deg2rad(fov) / 2)
+    phi = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    rx, ry = 47.0 + 12.0 * np.cos(phi), 25.0 + 12.0 * np.sin(phi)
+    rays = np.stack([rx - w / 2, -(ry - h / 2), -np.full_like(rx, f)], -1)
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    m = np.linalg.lstsq(rays, np.ones(64), rcond=None)[0]
+    c = m / np.linalg.norm(m) / np.sin(np.arccos(1 / np.linalg.norm(m)))
+    u = np.stack([x - w / 2, -(y - h / 2), -np.full_like(x, f)], -1)
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    b = u @ c
+    disc = b * b - (c @ c - 1)
+    hit = disc >= 0
+    t = b - np.sqrt(np.maximum(disc, 0))
+    n = t[:, None] * u - c
+    r = u - 2 * np.sum(u * n, -1, keepdims=True) * n
+    ok = hit & (disc > 1e-3)
+    np.testing.assert_array_equal(np.asarray(g.hit)[ok], hit[ok])
+    np.testing.assert_allclose(np.asarray(g.dirs)[ok], r[ok], atol=5e-4)
+    np.testing.assert_allclose(np.asarray(g.cos)[ok], -np.sum(u * n, -1)[ok], atol=5e-4)
+
+
+def test_sphere_from_rim_exact_cone():
+    d = np.array([0.3, -0.2, -1.0])
+    d /= np.linalg.norm(d)
+    alpha = 0.2
+    t1 = np.cross(d, [0, 1.0, 0])
+    t1 /= np.linalg.norm(t1)
+    t2 = np.cross(d, t1)
+    phi = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    rays = np.cos(alpha) * d + np.sin(alpha) * (np.cos(phi)[:, None] * t1 + np.sin(phi)[:, None] * t2)
+    axis, a = sphere_from_rim(jnp.asarray(rays))
+    np.testing.assert_allclose(np.asarray(axis), d, atol=1e-5)
+    assert abs(float(a) - alpha) < 1e-4
+
+
+def test_ball_reflectance_and_spec():
+    mirror = parse_ball("mirror")
+    np.testing.assert_allclose(np.asarray(mirror.reflectance(jnp.array([0.3, 1.0]))), 1.0)
+    chrome = parse_ball("chrome")
+    f0 = np.asarray(chrome.reflectance(jnp.array(1.0)))
+    assert np.all((f0 > 0.5) & (f0 < 0.7))  # a real chrome ball reflects ~60 %
+    np.testing.assert_allclose(np.asarray(chrome.reflectance(jnp.array(0.0))), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(parse_ball("chrome*0.5").reflectance(jnp.array(1.0))), 0.5 * f0, rtol=1e-6)
+    with pytest.raises(MaterialError):
+        parse_ball("plastic")
+
+
+def test_choose_cube_size():
+    assert choose_cube_size(206_000) == 64  # 512^2 photo of a mirror ball
+    assert choose_cube_size(3 * 6 * 8 * 8 * 8) == 8
+    assert choose_cube_size(10) == 4

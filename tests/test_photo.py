@@ -1,0 +1,90 @@
+"""Photos: linearisation, clipping, noise estimate, bracketed merge and its bad inputs."""
+
+import numpy as np
+import pytest
+
+from envmap_jax.errors import PhotoError
+from envmap_jax.inverse.photo import downsample_photo, estimate_noise, linearize, merge_brackets, photo_from_array
+
+
+def test_linearize_srgb_gamma_table():
+    c = np.linspace(0, 1, 101)
+    lin, slope = linearize(c, "srgb")
+    ref = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)  # IEC 61966-2-1
+    np.testing.assert_allclose(lin, ref, atol=1e-6)
+    num = np.gradient(ref, c)
+    np.testing.assert_allclose(slope[5:-5], num[5:-5], rtol=2e-2)
+    np.testing.assert_allclose(linearize(c, 2.2)[0], c**2.2, atol=1e-6)
+    np.testing.assert_allclose(linearize(c, np.linspace(0, 2, 11))[0], 2 * c, atol=1e-6)
+
+
+def test_ldr_clipping_and_noise_model():
+    img = np.full((20, 20, 3), 0.5)
+    img[:5, :5, 0] = 1.0
+    ph = photo_from_array(img, hdr=False, noise=0.0)
+    clipped = np.asarray(ph.clipped)
+    assert clipped[:5, :5, 0].all() and clipped.sum() == 25
+    # quantisation noise carried through the EOTF slope: 1/(255 sqrt 12) code units
+    _, slope = linearize(np.array([0.5]))
+    np.testing.assert_allclose(np.asarray(ph.sigma)[10, 10, 1], slope[0] / (255 * np.sqrt(12)), rtol=1e-5)
+
+
+def test_estimate_noise_white_noise_on_smooth_image():
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:200, 0:200] / 200.0
+    base = np.stack([xx, yy, xx * yy], -1) * 2 + 0.3 * np.sin(3 * xx)[..., None]
+    sig = np.array([0.01, 0.02, 0.005])
+    est = estimate_noise(base + sig * rng.standard_normal(base.shape))
+    np.testing.assert_allclose(est, sig, rtol=0.1)
+
+
+def _brackets(times, scene):
+    out = []
+    for t in times:
+        lin = np.clip(scene * t, 0, 1)
+        code = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)
+        code = np.round(code * 255) / 255
+        out.append(photo_from_array(code, hdr=False, exposure_time=t, noise=0.0))
+    return out
+
+
+def test_merge_brackets_recovers_radiance():
+    rng = np.random.default_rng(1)
+    scene = np.exp(rng.uniform(np.log(0.05), np.log(400.0), (32, 32, 3)))  # 4 decades
+    times = [1 / 10, 1 / 40, 1 / 160, 1 / 640]
+    merged = merge_brackets(_brackets(times, scene))
+    est = np.asarray(merged.linear) / times[0]
+    ok = ~np.asarray(merged.clipped)
+    assert ok.mean() > 0.95
+    rel = np.abs(est[ok] - scene[ok]) / scene[ok]
+    assert np.median(rel) < 0.01 and rel.max() < 0.2
+    # pixels clipped everywhere are lower bounds, not data
+    bright = scene * times[-1] > 1
+    assert np.all(np.asarray(merged.clipped)[bright])
+    assert np.all(est[bright] <= scene[bright] * 1.01)
+
+
+def test_merge_brackets_bad_input():
+    scene = np.full((16, 16, 3), 2.0)
+    ph = _brackets([0.1, 0.2], scene)
+    small = photo_from_array(np.full((8, 8, 3), 0.5), hdr=False, exposure_time=0.3)
+    with pytest.raises(PhotoError, match="same size"):
+        merge_brackets([ph[0], small])
+    no_t = photo_from_array(np.full((16, 16, 3), 0.5), hdr=False)
+    with pytest.raises(PhotoError, match="exposure time unknown"):
+        merge_brackets([ph[0], no_t])
+    with pytest.raises(PhotoError, match="different exposure times"):
+        merge_brackets(ph, exposure_times=[0.1, 0.1])
+    rng = np.random.default_rng(2)
+    varied = np.exp(rng.uniform(np.log(0.5), np.log(4.0), (40, 40, 3)))
+    a, b = _brackets([0.1, 0.2], varied)
+    with pytest.raises(PhotoError, match="inconsistent"):
+        merge_brackets([a, b], exposure_times=[0.1, 1.0])  # 10x claimed, 2x measured
+
+
+def test_downsample_photo_censoring():
+    img = np.full((8, 8, 3), 0.5)
+    img[0, 0] = 1.0
+    ph = downsample_photo(photo_from_array(img, hdr=False, noise=0.0), 4)
+    assert ph.linear.shape == (2, 2, 3)
+    assert np.asarray(ph.clipped)[0, 0].all() and not np.asarray(ph.clipped)[1, 1].any()

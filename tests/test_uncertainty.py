@@ -1,0 +1,57 @@
+"""Posterior std: exact diagonal vs an independent dense brute force, Hutchinson vs exact,
+and unseen directions (behind the ball) coming out uncertain."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envmap_jax.maps.cubemap import CubeMap, texel_directions
+from envmap_jax.maps.procedural import procedural_sky
+from envmap_jax.inverse import fit as F
+from envmap_jax.inverse.model import ProbeView, SphereCircle, ball_samples, parse_ball, render_samples
+from envmap_jax.inverse.uncertainty import posterior_std
+
+
+def _problem(size=4, fov=30.0):
+    truth = procedural_sky(size)
+    view = ProbeView(48, 48, SphereCircle(24, 24, 20), fov)
+    smp = ball_samples(view, parse_ball("chrome"), spp=2)
+    y = render_samples(truth, smp)
+    sig = jnp.full_like(y, 0.01)
+    return F.make_problem(F.ProbeData(smp, y, sig, jnp.zeros(y.shape, bool)), size), truth, smp, sig
+
+
+def test_exact_std_matches_dense_bruteforce():
+    prob, truth, smp, sig = _problem()
+    lam = 1e-2
+    std, method = posterior_std(prob, truth, lam, loss="l2", method="exact")
+    assert method == "exact"
+    # brute force: dense Jacobian of the lookup_cube model (not the sparse operator)
+    n = 6 * 4 * 4
+    for c in range(3):
+        def model(v, c=c):
+            x = jnp.zeros((6, 4, 4, 3)).at[..., c].set(v.reshape(6, 4, 4))
+            return render_samples(CubeMap(x), smp)[:, c] / sig[:, c]
+        j = np.asarray(jax.jacfwd(model)(jnp.zeros(n)), np.float64)
+        pairs = np.asarray(F.edge_pairs(4))
+        d = np.zeros((len(pairs), n))
+        d[np.arange(len(pairs)), pairs[:, 0]] = 1
+        d[np.arange(len(pairs)), pairs[:, 1]] = -1
+        h = j.T @ j + lam / float(prob.map_scale) ** 2 * d.T @ d
+        ref = np.sqrt(np.diag(np.linalg.inv(h)))
+        np.testing.assert_allclose(np.asarray(std.faces)[..., c].ravel(), ref, rtol=1e-3)
+
+
+def test_hutchinson_agrees_with_exact_and_unseen_is_uncertain():
+    prob, truth, _, _ = _problem(size=8, fov=60.0)  # near camera: a ~26 degree blind cap
+    ex, _ = posterior_std(prob, truth, 1e-2, loss="l2", method="exact")
+    hu, label = posterior_std(prob, truth, 1e-2, loss="l2", method="hutchinson", probes=400)
+    assert label.startswith("hutchinson")
+    e, h = np.asarray(ex.faces), np.asarray(hu.faces)
+    assert np.median(np.abs(h - e) / e) < 0.1
+    # directions behind the ball (toward -Z, away from the camera) are never seen
+    d = np.asarray(texel_directions(8))
+    back = d[..., 2] < -0.98
+    front = d[..., 2] > 0.5
+    assert back.any()
+    assert np.min(e[back]) > 10 * np.max(e[front])
