@@ -261,3 +261,16 @@ def test_forward_mode_jvp_matches_reverse_mode():
     w = jnp.ones_like(jv)
     gf, gd = vjp(w)
     np.testing.assert_allclose(float(jnp.sum(jv)), float(jnp.vdot(gf, tf) + jnp.vdot(gd, td)), rtol=1e-4)
+
+
+def test_padded_cube_lookup_equals_cube_lookup_and_gradient():
+    cube = _random_cube(8, seed=16)
+    d = jnp.asarray(np.random.default_rng(17).normal(size=(200, 3)), jnp.float32)
+    pc = C.pad_cube(cube)
+    assert pc.size == 8 and pc.channels == 3
+    np.testing.assert_array_equal(np.asarray(pc.faces), np.asarray(cube.faces))
+    for filt in ("bilinear", "nearest"):
+        np.testing.assert_allclose(C.lookup_cube(pc, d, filt), C.lookup_cube(cube, d, filt), atol=1e-7)
+    g1 = jax.grad(lambda f: C.lookup_cube(CubeMap(f), d).sum())(cube.faces)
+    g2 = jax.grad(lambda f: C.lookup_cube(C.pad_cube(CubeMap(f)), d).sum())(cube.faces)
+    np.testing.assert_allclose(g1, g2, atol=1e-6)

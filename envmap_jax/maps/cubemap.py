@@ -256,21 +256,50 @@ def _bilinear_flat(flat, face, s, t, size, offset):
     return bilinear4(flat, base, base + 1, base + p, base + p + 1, fx, fy)
 
 
+class PaddedCube(eqx.Module):
+    """A cube map with its seamless one-texel border already built (see :func:`pad_cube`).
+
+    ``padded``: (6, S+2, S+2, C). Looking up a ``PaddedCube`` skips rebuilding the border,
+    which pays when one map serves many lookup calls (rendering, fitting loops).
+    """
+
+    padded: Float[Array, "6 S+2 S+2 C"]
+
+    @property
+    def size(self) -> int:
+        return int(self.padded.shape[1]) - 2
+
+    @property
+    def channels(self) -> int:
+        return int(self.padded.shape[3])
+
+    @property
+    def faces(self) -> Float[Array, "6 S S C"]:
+        return self.padded[:, 1:-1, 1:-1]
+
+
+def pad_cube(cube: CubeMap) -> PaddedCube:
+    """Build the seamless border once; differentiable (the border is a gather of texels)."""
+    return PaddedCube(padded_faces(cube.faces))
+
+
 def lookup_cube(
-    cube: CubeMap, dirs: Float[Array, "... 3"], filter: str = "bilinear"
+    cube: CubeMap | PaddedCube, dirs: Float[Array, "... 3"], filter: str = "bilinear"
 ) -> Float[Array, "... C"]:
     """Radiance of ``cube`` looking along ``dirs`` (any length), seamless bilinear or nearest."""
-    faces = cube.faces
-    size, chans = faces.shape[1], faces.shape[3]
+    size, chans = cube.size, cube.channels
     face, s, t = face_st(dirs)
     if filter == "nearest":
         j = jnp.clip(jnp.floor(s * size), 0, size - 1).astype(jnp.int32)
         i = jnp.clip(jnp.floor(t * size), 0, size - 1).astype(jnp.int32)
-        return faces.reshape(-1, chans)[(face * size + i) * size + j]
+        if isinstance(cube, PaddedCube):
+            p = size + 2
+            return _gather(cube.padded.reshape(-1, chans), (face * p + i + 1) * p + j + 1)
+        return _gather(cube.faces.reshape(-1, chans), (face * size + i) * size + j)
     if filter != "bilinear":
         raise ValueError(f"unknown filter {filter!r}; use 'bilinear' or 'nearest'")
-    flat = padded_faces(faces).reshape(-1, chans)
-    return _bilinear_flat(flat, face, s, t, size, 0)
+    padded = cube.padded if isinstance(cube, PaddedCube) else padded_faces(cube.faces)
+    return _bilinear_flat(padded.reshape(-1, chans), face, s, t, size, 0)
 
 
 # --------------------------------------------------------------------------------------

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from jaxtyping import Array, Float
 
-from .cubemap import CubeMap, CubeMip, lookup_cube, lookup_lod
+from .cubemap import CubeMap, CubeMip, PaddedCube, lookup_cube, lookup_lod
 from .latlong import LatLong, lookup_latlong
 from .probe_maps import Angular, MirrorBall, lookup_probe
 
-EnvMap = CubeMap | LatLong | MirrorBall | Angular
+EnvMap = CubeMap | PaddedCube | LatLong | MirrorBall | Angular
 
 
 def lookup(env: EnvMap, dirs: Float[Array, "... 3"], filter: str = "bilinear") -> Float[Array, "... C"]:
@@ -18,7 +18,7 @@ def lookup(env: EnvMap, dirs: Float[Array, "... 3"], filter: str = "bilinear") -
     longitude, continuous at the poles) or ``"nearest"``. Pure; jit/grad/vmap-able in
     both the map and the directions.
     """
-    if isinstance(env, CubeMap):
+    if isinstance(env, (CubeMap, PaddedCube)):
         return lookup_cube(env, dirs, filter)
     if isinstance(env, LatLong):
         return lookup_latlong(env, dirs, filter)
@@ -26,4 +26,4 @@ def lookup(env: EnvMap, dirs: Float[Array, "... 3"], filter: str = "bilinear") -
         return lookup_probe(env, dirs, filter)
     if isinstance(env, CubeMip):
         return lookup_lod(env, dirs, 0.0)
-    raise TypeError(f"lookup needs a CubeMap, LatLong, MirrorBall or Angular map, not {type(env).__name__}")
+    raise TypeError(f"lookup needs a CubeMap, PaddedCube, LatLong, MirrorBall or Angular map, not {type(env).__name__}")
