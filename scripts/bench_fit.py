@@ -135,6 +135,7 @@ def main():
     ap.add_argument("--photo", type=int, default=512)
     ap.add_argument("--size", type=int, default=64)
     ap.add_argument("--quick", action="store_true", help="fewer Adam iterations / solvers")
+    ap.add_argument("--out", default="results", help="folder for bench_fit.json / .png")
     a = ap.parse_args()
     results = {"device": str(jax.devices()[0]), "cores": os.cpu_count(), "problems": []}
 
@@ -187,8 +188,8 @@ def main():
         "compile_s": {"target": 20.0, "measured_gn": big["gn"]["compile_s"]},
     }
     print("targets:", json.dumps(results["targets"]))
-    os.makedirs("results", exist_ok=True)
-    with open("results/bench_fit.json", "w") as f:
+    os.makedirs(a.out, exist_ok=True)
+    with open(os.path.join(a.out, "bench_fit.json"), "w") as f:
         json.dump(results, f, indent=1)
     try:
         import matplotlib
@@ -206,7 +207,7 @@ def main():
             ax.set_title(f"{entry['photo']}^2 photo -> 6x{entry['face']}^2 map")
             ax.legend()
         fig.tight_layout()
-        fig.savefig("results/bench_fit.png", dpi=110)
+        fig.savefig(os.path.join(a.out, "bench_fit.png"), dpi=110)
     except Exception as exc:  # the plot is a convenience
         print("plot skipped:", exc)
 
