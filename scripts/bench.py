@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-BENCHES = ("lookup", "irradiance", "render", "fit")
+BENCHES = ("lookup", "irradiance", "render", "fit", "fit_mitsuba")
 
 
 def _machine() -> str:
@@ -86,6 +86,8 @@ def main() -> int:
         status[name] = f"exit {code}, {secs:.0f} s"
         print(text, flush=True)
         title = "Stability report" if name == "stability" else f"`scripts/bench_{name}.py`"
+        if "|---" not in text and "| --- |" not in text:  # plain-text output: keep its columns
+            text = f"```\n{text.strip()}\n```"
         sections.append(f"#### {title}\n\n(exit {code}, {secs:.0f} s{', quick sizes' if a.quick else ''})\n\n{text.strip()}\n")
     header = (
         "### Benchmarks: speed against error\n\n"
