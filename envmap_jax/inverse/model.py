@@ -121,6 +121,10 @@ def parse_ball(spec: str | Ball = "chrome", tint=(1.0, 1.0, 1.0)) -> Ball:
 # Camera and sphere geometry
 
 
+def _as_nested_tuple(a):
+    return None if a is None else tuple(map(tuple, np.asarray(a, np.float64).tolist()))
+
+
 class ProbeView(eqx.Module):
     """How one photo saw the ball: image size, camera model, outline, and the map rotation.
 
@@ -134,8 +138,9 @@ class ProbeView(eqx.Module):
     height: int = eqx.field(static=True)
     circle: SphereCircle = eqx.field(static=True)
     fov_deg: float | None = eqx.field(static=True, default=None)
-    rim: np.ndarray | None = eqx.field(static=True, default=None)
-    rotation: np.ndarray | None = eqx.field(static=True, default=None)
+    # Static fields must be hashable, not arrays: kept as nested tuples, read back with np.asarray.
+    rim: tuple | None = eqx.field(static=True, default=None, converter=_as_nested_tuple)
+    rotation: tuple | None = eqx.field(static=True, default=None, converter=_as_nested_tuple)
 
     @property
     def orthographic(self) -> bool:
