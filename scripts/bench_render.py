@@ -80,7 +80,9 @@ def main(quick: bool = False):
             t0 = time.perf_counter()
             prefiltered = sh.prefilter_for_split_sum(env)
             jax.block_until_ready(prefiltered)
-            case["prefilter_seconds"] = time.perf_counter() - t0
+            case["prefilter_seconds"] = time.perf_counter() - t0  # includes its one compilation
+            case["prefilter_levels"] = {"roughness": list(prefiltered.roughness),
+                                        "face_sizes": [lv.size for lv in prefiltered.levels]}
         for spp in spps:
             row = {"spp": spp}
             t, img = _timed(lambda: render(env, "sphere", spec, camera, size, size, spp, prefiltered=prefiltered))

@@ -240,13 +240,31 @@ def test_ggx_sphere_reference_path(roughness):
     inner = _sphere_interior(w, h)
     err = _mean_rel(ours, ref, inner)
     msg = f"ggx roughness {roughness} (alpha {roughness**2:.3f}): reference path mean rel err {err:.4f}"
-    try:
-        fast = render(envj, "sphere", f"ggx:{roughness}", camera, w, h, 4, method="fast")
-        msg += f", split-sum mean rel err {_mean_rel(fast, ref, inner):.4f}"
-    except ImportError as exc:
-        msg += f", split-sum unavailable ({exc})"
+    fast = render(envj, "sphere", f"ggx:{roughness}", camera, w, h, 4, method="fast")
+    fast_err = _mean_rel(fast, ref, inner)
+    msg += f", split-sum mean rel err {fast_err:.4f}"
     print(msg + f" ({VARIANT})")
     assert err <= 0.01
+    # The split sum's known error (measured 0.009 / 0.021 / 0.070; most of it at r = 0.6 is
+    # the n = v = r assumption itself: 0.073 with the exact lobe integral and DFG).
+    assert fast_err <= _SPLIT_SUM_BOUND[roughness], (roughness, fast_err)
+
+
+_SPLIT_SUM_BOUND = {0.1: 0.015, 0.3: 0.03, 0.6: 0.09}
+
+
+@pytest.mark.slow
+def test_chrome_ggx_split_sum_uses_conductor_fresnel():
+    """Rough chrome (complex IOR per channel): the Fresnel-aware split sum vs Mitsuba's roughconductor Cr."""
+    env = read_latlong("lebombo_1k.hdr", 64)
+    w = h = 32
+    bsdf = {"type": "roughconductor", "material": "Cr", "distribution": "ggx", "alpha": 0.09, "sample_visible": True}
+    ref = mitsuba_render(mitsuba_scene(env, sphere_shape(bsdf), EYE, TARGET, UP, FOV, w, h, 4096), 4096)
+    envj = LatLong(jnp.asarray(env, jnp.float32))
+    fast = render(envj, "sphere", "conductor:chrome,0.3", cam.look_at(EYE, TARGET, UP, FOV), w, h, 4)
+    err = _mean_rel(fast, ref, _sphere_interior(w, h))
+    print(f"chrome ggx 0.3: split-sum mean rel err {err:.4f} ({VARIANT})")
+    assert err <= 0.03
 
 
 @pytest.mark.slow

@@ -50,7 +50,12 @@ from .sh import (
 from .sh_export import export_sh, irradiance_command, sh_to_filament, sh_to_gltf, sh_to_threejs
 from .specular import (
     PrefilteredCube,
+    fresnel_nodes,
     ggx_split_sum,
+    ggx_split_sum_fresnel,
+    lobe_width,
+    split_sum_fresnel_table,
+    split_sum_levels,
     prefilter_ggx,
     roughness_to_lod,
     split_sum_lookup,
@@ -108,4 +113,5 @@ __all__ = [
     "sh_to_gltf",
     "export_sh",
     "irradiance_command",
+    "fresnel_nodes", "ggx_split_sum_fresnel", "lobe_width", "split_sum_fresnel_table", "split_sum_levels",
 ]

@@ -307,7 +307,12 @@ def lookup_cube(
 
 
 class CubeMip(eqx.Module):
-    """A mip chain of cube maps, ``levels[0]`` the finest; each level halves the face size."""
+    """A chain of cube maps, ``levels[0]`` the finest, face sizes non-increasing.
+
+    :func:`mipmap` halves the size at each level; prefiltered chains
+    (``lighting.specular``) may keep a size over several levels. :func:`lookup_lod`
+    works for any sizes.
+    """
 
     levels: tuple[CubeMap, ...]
 

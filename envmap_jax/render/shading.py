@@ -310,33 +310,69 @@ def _to_cube(env, size: int | None = None):
     return to_cube(env, size)
 
 
+def _split_sum_base_size(env) -> int:
+    """Face size of the prefiltered base: the power of two >= the lat-long height (a cube
+    face of H texels has about the lat-long's texel angle at its centre and finer ones
+    toward its corners), at least 32, at most 256; a CubeMap keeps its own size."""
+    from ..maps.cubemap import CubeMap
+
+    if isinstance(env, CubeMap):
+        return env.size
+    h = int(getattr(env, "height", 128))
+    return int(min(256, max(32, 1 << int(_np.ceil(_np.log2(max(h, 1)))))))
+
+
 def prefilter_for_split_sum(env, size: int | None = None, **kwargs):
-    """The GGX-prefiltered mip chain (``envmap_jax.lighting.specular.prefilter_ggx``) of ``env``.
+    """The GGX-prefiltered chain (``envmap_jax.lighting.specular.prefilter_ggx``) of ``env``.
 
-    Compute it once per map and pass it to :func:`shade_ggx_split_sum` (or ``render``) as
-    ``prefiltered``; it is linear in the map, so gradients flow through it.
+    Defaults (each measured against Mitsuba 3, ``tests/test_render_mitsuba.py``): the base
+    face size of :func:`_split_sum_base_size` (or ``size``), and the levels of
+    ``split_sum_levels``: roughness every 1/16 (linear interpolation between close levels),
+    full resolution kept while the lobe is narrow, and the Smith lobe weight. Pass
+    ``roughness=`` / ``sizes=`` / ``weight=`` to override. Compute it once per map and pass
+    it to :func:`shade_ggx_split_sum` (or ``render``) as ``prefiltered``; it is linear in
+    the map, so gradients flow through it.
     """
-    from ..lighting.specular import prefilter_ggx
+    from ..lighting.specular import prefilter_ggx, split_sum_levels
 
-    return prefilter_ggx(_to_cube(env, size), **kwargs)
+    cube = _to_cube(env, _split_sum_base_size(env) if size is None else size)
+    if "roughness" not in kwargs and "num_levels" not in kwargs:
+        rough, sizes = split_sum_levels(cube.size)
+        kwargs.setdefault("roughness", rough)
+        kwargs.setdefault("sizes", sizes)
+    # 256 samples: within 0.1 point of 512 against Mitsuba (r = 0.1, 0.3, 0.6), half the time.
+    kwargs.setdefault("samples", 256)
+    return prefilter_ggx(cube, **kwargs)
+
+
+_FRESNEL_NODES = 33
 
 
 def shade_ggx_split_sum(env, gbuf, material, prefiltered=None, table=None, table_size: int = 32) -> Float[Array, "... C"]:
     """Fast GGX reflection with the split-sum approximation (Karis 2013), by the lighting stage.
 
-    ``L_o ~= Lpre(r, roughness) (F0 A(n.v, roughness) + B(n.v, roughness))``: ``Lpre`` the
-    GGX-prefiltered map along ``r = reflect(-v, n)``, ``(A, B)`` the split-sum table
-    (``envmap_jax.lighting.specular.ggx_split_sum``). ``F0`` is the material's Fresnel at
-    normal incidence (the exact conductor/dielectric value; 1 for F = 1).
+    ``L_o ~= Lpre(r, roughness) sum_m W_m(n.v, roughness) F(c_m)``: ``Lpre`` the
+    GGX-prefiltered map along ``r = reflect(-v, n)``, ``W`` the Fresnel-aware split-sum
+    table (``envmap_jax.lighting.specular.split_sum_fresnel_table``, separable Smith
+    masking as Mitsuba's ``roughconductor``) and ``F`` the material's own Fresnel curve
+    (exact conductor / dielectric / Schlick, times its tint) at the table's ``v.h`` nodes,
+    so no Schlick scale/bias stands in for a conductor. ``table``: an (n, n, 2) scale/bias
+    table (``split_sum_table``) selects the classic ``F0 A + B`` instead, ``F0`` the
+    material's Fresnel at normal incidence.
     """
     from ..lighting import specular as _spec
 
     if prefiltered is None:
         prefiltered = prefilter_for_split_sum(env)
+    if table is not None and table.shape[-1] == 2:
+        f0 = fresnel(material, jnp.ones(gbuf.normal.shape[:-1], gbuf.normal.dtype))
+        spec = _spec.ggx_split_sum(prefiltered, table, gbuf.normal, gbuf.view, material.roughness, f0)
+        return spec * _front(gbuf)
     if table is None:
-        table = _spec.split_sum_table(table_size)
-    f0 = fresnel(material, jnp.ones(gbuf.normal.shape[:-1], gbuf.normal.dtype))
-    spec = _spec.ggx_split_sum(prefiltered, table, gbuf.normal, gbuf.view, material.roughness, f0)
+        table = jnp.asarray(_spec._fresnel_table_np(table_size, _FRESNEL_NODES, 8192, "separable"))
+    nodes = _spec.fresnel_nodes(table.shape[-1], gbuf.normal.dtype)
+    f_nodes = fresnel(material, nodes)
+    spec = _spec.ggx_split_sum_fresnel(prefiltered, table, gbuf.normal, gbuf.view, material.roughness, f_nodes)
     return spec * _front(gbuf)
 
 
