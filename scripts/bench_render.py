@@ -55,7 +55,7 @@ def _err(img, ref, mask):
     return mt._mean_rel(img, ref, mask), mt.psnr(img, ref)
 
 
-def main(quick: bool = False):
+def main(quick: bool = False, out: str | None = None):
     size = 256 if quick else 512
     spps = [1, 4, 16] if quick else [1, 4, 16, 64]
     ref_spp = 256 if quick else 1024
@@ -133,8 +133,8 @@ def main(quick: bool = False):
                                     "hit_fraction": float((face >= 0).mean())}
         print("bunny G-buffer:", results["bunny_gbuffer"], flush=True)
 
-    out = ROOT / "results"
-    out.mkdir(exist_ok=True)
+    out = Path(out) if out else ROOT / "results"
+    out.mkdir(parents=True, exist_ok=True)
     (out / "bench_render.json").write_text(json.dumps(results, indent=2))
     _plot(results, out / "bench_render.png")
     print(f"wrote {out / 'bench_render.json'} and bench_render.png")
@@ -165,4 +165,10 @@ def _plot(results, path):
 
 
 if __name__ == "__main__":
-    main(quick="--quick" in sys.argv)
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="256^2, fewer spp")
+    ap.add_argument("--out", default=None, help="folder for bench_render.json / .png (default results/)")
+    a = ap.parse_args()
+    main(quick=a.quick, out=a.out)
