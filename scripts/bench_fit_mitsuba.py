@@ -1,0 +1,225 @@
+"""Benchmark: no inverse crime -- fit maps to chrome-ball photos rendered by Mitsuba 3.
+
+For each Poly Haven map (area-averaged to a small lat-long first):
+  1. Mitsuba 3 renders a square photo of a unit ball (path tracer, perspective camera on
+     +Z, vertical fov 20 deg, the ball's outline 85 % of the half-height; box filter):
+       chrome-hdr   conductor "Cr" (= our "chrome"), linear HDR, the known outline given;
+       mirror-hdr   perfect mirror, linear HDR, the known outline given;
+       chrome-ldr   the chrome photo exposed (median ball pixel -> 0.18), clipped at 1,
+                    8-bit sRGB; the ball found automatically (detect_sphere), clipped
+                    pixels censored (lower bounds).
+  2. envmap_jax.fit_probe (face size by its own rule, prior weight by the discrepancy
+     principle). Mitsuba's photos are noise free, so the noise model is the map's
+     representation error: 2 % of the local maximum over ~3 texels
+     (envmap_jax.inverse.evaluate.local_scale_sigma; see its doc for why not 2 % of the
+     pixel itself, fit_probe's model_error).
+  3. The recovered map against the truth over the texels the posterior std calls
+     observed (PSNR after a log-space exposure scale, log-RMSE, power ratio), and the
+     three-sphere protocol: diffuse (albedo 0.8), GGX perceptual roughness 0.3
+     (alpha 0.09), GGX alpha 0.3, and mirror spheres rendered by envmap_jax.render under
+     the true and the recovered map, from the photo's own viewpoint (the ball's blind
+     spot, -Z, lies behind the spheres there; only their pixels are compared, no
+     background): si-RMSE (relative, after the best scale) and mean RGB angular error.
+     "oracle" rows: the truth rasterised to the same cube face, i.e. what the face size
+     alone costs.
+Targets (issue 5): diffuse angular error < 1 deg, si-RMSE < 0.05.
+Writes DIR/bench_fit_mitsuba.json and DIR/bench_fit_mitsuba.png.
+
+    python scripts/bench_fit_mitsuba.py [--quick] [--out notebooks/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data" / "envmaps" / "polyhaven_1k"
+MAPS = ("rooitou_park", "st_fagans_interior", "potsdamer_platz")
+FOV, FILL = 20.0, 0.85
+
+
+def load_truth(name: str, height: int) -> np.ndarray:
+    """The Poly Haven map ``name`` area-averaged to ``height`` x ``2 height`` (to_latlong)."""
+    from envmap_jax.io import read_envmap
+    from envmap_jax.maps.convert import to_latlong
+
+    return np.asarray(to_latlong(read_envmap(DATA / f"{name}_1k.hdr"), height).image, np.float64)
+
+
+def run_case(truth, kind: str, photo_size: int, render_size: int, spp: int, loss: str, rel: float = 0.02):
+    """Render, fit and evaluate one photo; returns (row dict, images for the figure)."""
+
+    from envmap_jax.errors import SphereNotFoundError
+    from envmap_jax.inverse import choose_cube_size, fit_probe, photo_from_array
+    from envmap_jax.inverse import evaluate as E
+    from envmap_jax.render.camera import look_at
+
+    ball = "mirror" if kind.startswith("mirror") else "chrome"
+    t0 = time.perf_counter()
+    hdr, circle = E.mitsuba_probe_photo(truth, ball, photo_size, FOV, FILL, spp)
+    t_render = time.perf_counter() - t0
+    face = choose_cube_size(int(math.pi * circle[2] ** 2))
+    window = E.texel_window(circle[2], face)
+    row = {"kind": kind, "photo_size": photo_size, "true_circle": list(circle), "mitsuba_render_s": t_render}
+    if kind.endswith("ldr"):
+        # Expose for the ball (median ball pixel -> 0.18): the sun and bright sky clip.
+        yy, xx = np.mgrid[:photo_size, :photo_size] + 0.5
+        on_ball = np.hypot(xx - circle[0], yy - circle[1]) < circle[2]
+        code, exposure = E.ldr_photo(hdr, exposure=0.18 / float(np.median(hdr[on_ball].mean(-1))))
+        photo = photo_from_array(code.astype(np.float32), hdr=False, source=f"{kind}.png")
+        row["ldr_exposure"] = exposure
+        row["clipped_fraction_ball"] = None
+        sphere = "auto"
+        shown = code
+    else:
+        photo = photo_from_array(hdr.astype(np.float32), hdr=True, source=f"{kind}.exr")
+        sphere = circle
+        shown = None
+    photo = E.with_local_sigma(photo, rel, window)
+    t1 = time.perf_counter()
+    try:
+        fit = fit_probe(photo, size=face, sphere=sphere, fov=FOV, ball=ball, model_error=0.0, loss=loss)
+    except SphereNotFoundError as exc:
+        row["error"] = f"SphereNotFoundError: {exc}"
+        return row, None
+    row["fit_s"] = time.perf_counter() - t1
+    rep = fit.report
+    row.update({
+        "face_size": rep["model"]["face_size"], "prior_weight": rep["prior_weight"]["value"],
+        "chi2_per_datum": rep["residual"]["chi2_per_datum"], "iterations": rep["solve"]["iterations"],
+        "clipped_fraction_ball": rep["model"]["clipped_fraction"], "sphere": rep["sphere"],
+        "fit_time_breakdown_s": rep["time_s"],
+    })
+    if sphere == "auto":
+        c = rep["sphere"]
+        row["detection_error_px"] = {"centre": float(math.hypot(c["cx"] - circle[0], c["cy"] - circle[1])),
+                                     "radius": float(c["r"] - circle[2])}
+    d = E.probe_camera_distance(FOV, FILL)
+    camera = look_at((0.0, 0.0, d), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), FOV)
+    t2 = time.perf_counter()
+    metrics, images, extra = E.evaluate_fit(fit, truth, camera, render_size, 4)
+    row["evaluate_s"] = time.perf_counter() - t2
+    row.update(metrics)
+    images = {"photo": hdr if shown is None else shown, "photo_is_code": shown is not None, "fit": fit,
+              "spheres": images, **extra}
+    return row, images
+
+
+def _tonemap(x, ref_scale):
+    return np.clip(np.asarray(x, np.float64) / ref_scale, 0.0, 1.0) ** (1 / 2.2)
+
+
+def figure(path, results):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import jax.numpy as jnp
+    import matplotlib.pyplot as plt
+
+    from envmap_jax.maps.convert import to_latlong
+    from envmap_jax.maps.cubemap import CubeMap
+
+    rows = [(name, r, im) for name, r, im in results if im is not None]
+    cols = ["photo", "true map", "recovered map", "posterior std", "diffuse true", "diffuse fit",
+            "GGX r0.3 true", "GGX r0.3 fit", "mirror true", "mirror fit"]
+    fig, axes = plt.subplots(len(rows), len(cols), figsize=(2.0 * len(cols), 1.9 * len(rows) + 0.4), squeeze=False)
+    for (name, row, im), ax in zip(rows, axes):
+        fit = im["fit"]
+        truth_ll = im["truth_latlong"]
+        scale = float(np.percentile(truth_ll, 99))
+        ll_fit = np.asarray(to_latlong(fit.map, truth_ll.shape[0] // 2).image)
+        ll_std = np.asarray(to_latlong(CubeMap(jnp.asarray(fit.uncertainty.faces)), truth_ll.shape[0] // 2).image)
+        photo = im["photo"] if im["photo_is_code"] else _tonemap(im["photo"], scale)
+        panels = [photo, _tonemap(truth_ll, scale), _tonemap(ll_fit * row["exposure_scale"], scale),
+                  np.log10(ll_std.mean(-1) + 1e-6)]
+        sph = im["spheres"]
+        for key in ("diffuse", "ggx_r0.3", "mirror"):
+            t, f = sph["true"][key], sph["fit"][key]
+            s = float(np.percentile(t, 99.5)) or 1.0
+            a = float(np.sum(t * f) / max(np.sum(f * f), 1e-30))
+            panels += [_tonemap(t, s), _tonemap(a * f, s)]
+        for k, (a, p) in enumerate(zip(ax, panels)):
+            a.imshow(p, cmap="magma" if k == 3 else None)
+            a.set_xticks([])
+            a.set_yticks([])
+        ax[0].set_ylabel(f"{name}\n{row['kind']}", fontsize=7)
+    for a, c in zip(axes[0], cols):
+        a.set_title(c, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="256^2 photos of 256x128 maps (else 512^2 of 512x256)")
+    ap.add_argument("--out", default=str(ROOT / "notebooks" / "results"))
+    ap.add_argument("--maps", default=",".join(MAPS))
+    ap.add_argument("--kinds", default="chrome-hdr,mirror-hdr,chrome-ldr")
+    ap.add_argument("--loss", default="l2", help="fit_probe loss (huber treats a sun as an outlier)")
+    args = ap.parse_args(argv)
+    from envmap_jax.inverse import evaluate as E
+
+    try:
+        variant = E.mitsuba_variant()
+    except ImportError as exc:
+        print(f"mitsuba is not available: {exc}", file=sys.stderr)
+        return 2
+    if not DATA.exists():
+        print(f"real test data not available: {DATA}", file=sys.stderr)
+        return 2
+    photo_size, map_height, render_size, spp = (256, 128, 64, 64) if args.quick else (512, 256, 128, 64)
+    os.makedirs(args.out, exist_ok=True)
+    results, table = [], []
+    for name in args.maps.split(","):
+        truth = load_truth(name, map_height)
+        for kind in args.kinds.split(","):
+            row, im = run_case(truth, kind, photo_size, render_size, spp, args.loss)
+            row["map"] = name
+            row["map_size"] = [map_height, 2 * map_height]
+            if im is not None:
+                im["truth_latlong"] = truth
+            results.append((name, row, im))
+            table.append(row)
+            _print_row(row)
+    summary = {"variant": variant, "fov_deg": FOV, "fill": FILL, "quick": args.quick, "loss": args.loss,
+               "targets": {"diffuse_angular_deg": 1.0, "si_rmse": 0.05}, "rows": table}
+    with open(os.path.join(args.out, "bench_fit_mitsuba.json"), "w") as fh:
+        json.dump(summary, fh, indent=1, default=float)
+    figure(os.path.join(args.out, "bench_fit_mitsuba.png"), results)
+    print(f"wrote {os.path.join(args.out, 'bench_fit_mitsuba.json')} and bench_fit_mitsuba.png")
+    return 0
+
+
+def _print_row(row):
+    if "error" in row:
+        print(f"{row['map']:20s} {row['kind']:11s} FAILED: {row['error']}")
+        return
+    sp, orc = row["spheres"], row.get("spheres_oracle", {})
+    mats = list(sp)
+    head = f"{'map':20s} {'kind':11s} {'face':>4s} {'lam':>8s} {'fit s':>6s} {'obs':>5s} {'PSNR':>6s} {'logRMSE':>7s} {'power':>6s} " + \
+        " ".join(f"{'si:' + m[:9]:>12s}" for m in mats) + f" {'diff ang':>8s}"
+    print(head)
+    power = float(np.mean(row["power_ratio"]))
+    line = (f"{row['map']:20s} {row['kind']:11s} {row['face_size']:4d} {row['prior_weight']:8.1e} {row['fit_s']:6.1f} "
+            f"{row['observed_fraction']:5.2f} {row['psnr_db']:6.1f} {row['log_rmse']:7.3f} {power:6.3f} "
+            + " ".join(f"{sp[m]['si_rmse']:12.4f}" for m in mats) + f" {sp['diffuse']['angular_deg']:8.3f}")
+    print(line)
+    if orc:
+        print(f"{'  (oracle: truth on the same cube)':70s}" + " ".join(f"{orc[m]['si_rmse']:12.4f}" for m in mats)
+              + f" {orc['diffuse']['angular_deg']:8.3f}")
+    if "detection_error_px" in row:
+        print(f"  detected sphere: centre off by {row['detection_error_px']['centre']:.2f} px, radius by "
+              f"{row['detection_error_px']['radius']:+.2f} px; clipped fraction {row['clipped_fraction_ball']:.3f}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
