@@ -31,8 +31,7 @@ def _read_hdr(path) -> np.ndarray:
     import OpenImageIO as oiio
 
     inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        pytest.skip(f"OpenImageIO cannot open {path}")
+    assert inp is not None, f"OpenImageIO cannot open {path}"  # present but unreadable is a failure
     img = inp.read_image("float")
     inp.close()
     return np.asarray(img, np.float32)[..., :3]
