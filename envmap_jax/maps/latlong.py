@@ -25,7 +25,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .cubemap import bilinear4
-from .sphere import safe_atan2, safe_norm
+from .sphere import safe_atan2, safe_sqrt
 
 
 class LatLong(eqx.Module):
@@ -56,7 +56,7 @@ def dir_to_uv(dirs: Float[Array, "... 3"]) -> tuple[Float[Array, "..."], Float[A
     x, y, z = dirs[..., 0], dirs[..., 1], dirs[..., 2]
     u = safe_atan2(x, -z) * (0.5 / np.pi)
     u = jnp.where(u < 0, u + 1.0, u)
-    rho = safe_norm(jnp.stack([x, z], axis=-1))
+    rho = safe_sqrt(x * x + z * z)
     v = safe_atan2(rho, y) * (1.0 / np.pi)
     return u, v
 
@@ -108,21 +108,24 @@ def lookup_latlong(
         return img.reshape(-1, c)[i * w + j]
     if filter != "bilinear":
         raise ValueError(f"unknown filter {filter!r}; use 'bilinear' or 'nearest'")
+    # Padded image: pole rows above and below, and column 0 repeated at the right so the
+    # longitude wrap needs no integer modulo (slow on XLA's CPU backend).
     top = jnp.broadcast_to(img[:1].mean(axis=1, keepdims=True), (1, w, c))
     bot = jnp.broadcast_to(img[-1:].mean(axis=1, keepdims=True), (1, w, c))
-    flat = jnp.concatenate([top, img, bot], axis=0).reshape(-1, c)
+    padded = jnp.concatenate([top, img, bot], axis=0)
+    padded = jnp.concatenate([padded, padded[:, :1]], axis=1)
+    wp = w + 1
+    flat = padded.reshape(-1, c)
     x = u * w - 0.5
+    x = jnp.where(x < 0.0, x + w, x)
     # Row coordinate in the padded image, whose first and last rows hold the pole values.
     # The poles sit half a texel beyond the outer texel centres, so that half texel is
     # stretched over a full padded row: the pole value is reached exactly at v = 0 and 1.
     yr = v * h - 0.5
     y = jnp.where(yr < 0.0, 1.0 + 2.0 * yr, jnp.where(yr > h - 1.0, h + 2.0 * (yr - (h - 1.0)), yr + 1.0))
-    x0f = jnp.floor(x)
+    x0f = jnp.clip(jnp.floor(x), 0.0, w - 1.0)
     y0f = jnp.clip(jnp.floor(y), 0.0, float(h))
-    fx = x - x0f
+    fx = jnp.clip(x - x0f, 0.0, 1.0)
     fy = jnp.clip(y - y0f, 0.0, 1.0)
-    x0 = x0f.astype(jnp.int32) % w
-    x1 = (x0 + 1) % w
-    row0 = y0f.astype(jnp.int32) * w
-    row1 = row0 + w
-    return bilinear4(flat, row0 + x0, row0 + x1, row1 + x0, row1 + x1, fx, fy)
+    base = y0f.astype(jnp.int32) * wp + x0f.astype(jnp.int32)
+    return bilinear4(flat, base, base + 1, base + wp, base + wp + 1, fx, fy)

@@ -82,11 +82,14 @@ def _atan_unit(a):
     return jnp.where(big, np.pi / 4, 0.0) + b * p
 
 
+@jax.custom_jvp
 def safe_atan2(y: Float[Array, "..."], x: Float[Array, "..."]) -> Float[Array, "..."]:
     """``atan2(y, x)`` in (-pi, pi]; 0 with a zero gradient at ``x = y = 0`` (not NaN).
 
     Octant reduction to ``atan(min/max)`` and a polynomial (accurate to 4e-8 rad in
-    float32), vectorised, unlike XLA's CPU ``atan2``.
+    float32), vectorised, unlike XLA's CPU ``atan2``. Its derivative is the exact one,
+    ``(x dy - y dx) / (x^2 + y^2)`` (custom JVP: cheaper than differentiating the
+    reduction, and the same for forward and reverse mode).
     """
     ax, ay = jnp.abs(x), jnp.abs(y)
     # Select rather than min/max: at |x| = |y| min/max would split the gradient between
@@ -100,6 +103,16 @@ def safe_atan2(y: Float[Array, "..."], x: Float[Array, "..."]) -> Float[Array, "
     r = jnp.where(swap, np.pi / 2 - r, r)
     r = jnp.where(x < 0, np.pi - r, r)
     return jnp.where(y < 0, -r, r)
+
+
+@safe_atan2.defjvp
+def _safe_atan2_jvp(primals, tangents):
+    y, x = primals
+    dy, dx = tangents
+    r2 = x * x + y * y
+    ok = r2 > 0
+    inv = jnp.where(ok, 1.0 / jnp.where(ok, r2, 1.0), 0.0)
+    return safe_atan2(y, x), (x * dy - y * dx) * inv
 
 
 def reflect(i: Float[Array, "... 3"], n: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
