@@ -226,3 +226,11 @@ def test_convert_dispatch_and_errors():
         E.convert(cube, "octahedral")
     with pytest.raises(ValueError):
         E.to_cube(cube, 0)
+
+
+def test_padded_cube_converts_like_its_cube():
+    cube = E.procedural_sky(8, "cube")
+    pc = E.pad_cube(cube)
+    np.testing.assert_allclose(np.asarray(E.to_latlong(pc, 8).image), np.asarray(E.to_latlong(cube, 8).image), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(E.rotate_env(pc, yaw=30.0).faces), np.asarray(E.rotate_env(cube, yaw=30.0).faces),
+                               rtol=1e-6)

@@ -25,7 +25,7 @@ from jaxtyping import Array, Float
 from . import cubemap as _cube
 from . import latlong as _ll
 from . import probe_maps as _probe
-from .cubemap import CubeMap
+from .cubemap import CubeMap, PaddedCube
 from .latlong import LatLong
 from .lookup import EnvMap, lookup
 from .probe_maps import Angular, MirrorBall
@@ -34,7 +34,7 @@ from .sphere import rotate, rotation_matrix
 
 def texel_spacing(env: EnvMap) -> float:
     """Angular spacing (radians) of the map's texels at their finest relevant place."""
-    if isinstance(env, CubeMap):
+    if isinstance(env, (CubeMap, PaddedCube)):
         return (math.pi / 2.0) / env.size
     if isinstance(env, LatLong):
         return math.pi / env.height
@@ -182,7 +182,7 @@ def rotate_env(env: EnvMap, rotation=None, *, yaw: float = 0.0, pitch: float = 0
     """
     r = rotation if rotation is not None else rotation_matrix(yaw, pitch, roll, degrees=degrees)
     k = supersample or _auto_supersample(env, texel_spacing(env))
-    if isinstance(env, CubeMap):
+    if isinstance(env, (CubeMap, PaddedCube)):
         return to_cube(env, env.size, k, rotation=r)
     if isinstance(env, LatLong):
         return to_latlong(env, env.height, env.width, k, rotation=r)
