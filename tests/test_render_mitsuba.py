@@ -70,20 +70,10 @@ def read_latlong(name: str, height: int) -> np.ndarray:
 
 
 def mitsuba_envmap_image(image: np.ndarray) -> np.ndarray:
-    """The (2H + 1, W) image whose Mitsuba bilinear interpolation equals our lookup.
+    """The (2H + 1, W) image whose Mitsuba bilinear interpolation equals our lookup."""
+    from envmap_jax.maps.convert import latlong_for_mitsuba
 
-    Mitsuba puts row k of an H'-row image at v = k / (H' - 1); with H' = 2H + 1 its rows
-    sit at v = k / 2H: odd k on our texel centres (our rows), even k halfway between (the
-    mean of the two rows, which is what our bilinear lookup gives there), and the poles,
-    where our lookup reaches the mean of the edge row.
-    """
-    h, w, c = image.shape
-    out = np.empty((2 * h + 1, w, c), image.dtype)
-    out[1::2] = image
-    out[2:-1:2] = 0.5 * (image[:-1] + image[1:])
-    out[0] = image[0].mean(axis=0)
-    out[-1] = image[-1].mean(axis=0)
-    return out
+    return latlong_for_mitsuba(image)
 
 
 def mitsuba_scene(env_image, shape: dict, eye, target, up, fov, width, height, spp, max_depth=2,

@@ -200,20 +200,11 @@ def mitsuba_variant() -> str:
 
 
 def mitsuba_envmap_image(image: np.ndarray) -> np.ndarray:
-    """The (2H + 1, W) image whose Mitsuba bilinear interpolation equals our lat-long lookup.
+    """The (2H + 1, W) image Mitsuba's envmap needs to match our lookup (see
+    :func:`envmap_jax.maps.convert.latlong_for_mitsuba`)."""
+    from ..maps.convert import latlong_for_mitsuba
 
-    Mitsuba puts row k of an H'-row bitmap at ``v = k / (H' - 1)``; with ``H' = 2H + 1``
-    the odd rows sit on our cell-centred texels, the even ones halfway (the mean of the
-    two rows, which is our bilinear value there) and on the poles (the mean of the edge
-    row). Checked texel by texel in tests/test_render_mitsuba.py.
-    """
-    h, w, c = image.shape
-    out = np.empty((2 * h + 1, w, c), image.dtype)
-    out[1::2] = image
-    out[2:-1:2] = 0.5 * (image[:-1] + image[1:])
-    out[0] = image[0].mean(axis=0)
-    out[-1] = image[-1].mean(axis=0)
-    return out
+    return latlong_for_mitsuba(image)
 
 
 def mitsuba_probe_photo(env_image, ball: str = "chrome", size: int = 256, fov_deg: float = 20.0, fill: float = 0.85,

@@ -271,6 +271,25 @@ def latlong_to_convention(env: LatLong, name: str) -> Float[Array, "H W C"]:
     return _remap_columns(env.image, s, c, inverse=True)
 
 
+def latlong_for_mitsuba(image: Float[Array, "H W C"]) -> np.ndarray:
+    """The (2H + 1, W, C) image whose Mitsuba 3 ``envmap`` interpolation equals our lookup.
+
+    Mitsuba puts row k of an H'-row bitmap at ``v = k / (H' - 1)`` (first and last rows on
+    the poles; src/emitters/envmap.cpp). With ``H' = 2H + 1`` its odd rows sit on our
+    cell-centred texels, its even rows halfway between them (the mean of the two rows,
+    which is our bilinear value there) and on the poles (the mean of the edge row, where
+    our lookup ends). Checked texel by texel in tests/test_render_mitsuba.py.
+    """
+    image = np.asarray(image)
+    h, w, c = image.shape
+    out = np.empty((2 * h + 1, w, c), image.dtype)
+    out[1::2] = image
+    out[2:-1:2] = 0.5 * (image[:-1] + image[1:])
+    out[0] = image[0].mean(axis=0)
+    out[-1] = image[-1].mean(axis=0)
+    return out
+
+
 def convert(env: EnvMap, to: str, size: int | None = None) -> EnvMap:
     """Convert to ``to`` in {"cube", "latlong", "mirrorball", "angular"} (size: face/height/N)."""
     default = {
