@@ -98,7 +98,9 @@ def run_demo(out: str = "demo_out") -> dict:
     fit_summary = demo_fit(out=out)
     summary["fit"] = fit_summary
     sph = fit_summary["detected_sphere"]
-    print(f"   detected the ball: {sph}")
+    n = fit_summary["photo"][0]  # demo_fit renders the ball at the image centre, radius 0.42 n
+    print(f"   detected the ball at ({sph['cx']:.2f}, {sph['cy']:.2f}), radius {sph['r']:.2f} px "
+          f"(rendered at ({n / 2:.2f}, {n / 2:.2f}), radius {0.42 * n:.2f}), confidence {sph.get('confidence', float('nan')):.2f}")
     print(f"   fitted a 6x{fit_summary['face_size']}^2 map in {fit_summary['time_s']:.1f} s "
           f"({fit_summary['iterations']} iterations, prior weight {fit_summary['prior_weight']:.3g})")
     print(f"   over the {100 * fit_summary['seen_fraction']:.0f}% of texels the photo determines: median relative "
