@@ -298,7 +298,8 @@ def read_image(
 
     Metadata keys: path, format (OpenImageIO's name), width, height, channels (count in
     the file), channel_names, sample_type, bit_depth, envmap ("latlong", "cube" or None),
-    exposure_time, f_number, iso (EXIF, None if absent), miplevels, subimages, tiled,
+    exposure_time, f_number, iso, focal_length_mm, focal_length_35mm, exif_pixel_size
+    (EXIF, None if absent), miplevels, subimages, tiled,
     color_space, linearized, notes.
     """
     path = os.fspath(path)
@@ -372,6 +373,9 @@ def read_image(
         "exposure_time": optional_float("ExposureTime"),
         "f_number": optional_float("FNumber"),
         "iso": optional_float("Exif:PhotographicSensitivity") or optional_float("Exif:ISOSpeedRatings"),
+        "focal_length_mm": optional_float("Exif:FocalLength"),
+        "focal_length_35mm": optional_float("Exif:FocalLengthIn35mmFilm"),
+        "exif_pixel_size": [optional_float("Exif:PixelXDimension"), optional_float("Exif:PixelYDimension")],
         "miplevels": miplevels,
         "subimages": int(spec.get_int_attribute("oiio:subimages", 1)),
         "tiled": bool(spec.tile_width > 0),

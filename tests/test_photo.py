@@ -88,3 +88,43 @@ def test_downsample_photo_censoring():
     ph = downsample_photo(photo_from_array(img, hdr=False, noise=0.0), 4)
     assert ph.linear.shape == (2, 2, 3)
     assert np.asarray(ph.clipped)[0, 0].all() and not np.asarray(ph.clipped)[1, 1].any()
+
+
+def test_fov_from_exif_closed_form_and_crops():
+    from envmap_jax.inverse.photo import fov_from_exif
+
+    # A 36 x 24 mm frame at f35 = 24 mm: vertical half-extent 12 mm, fov = 2 atan(12/24).
+    meta = {"width": 3000, "height": 2000, "focal_length_35mm": 24.0, "exif_pixel_size": [6000, 4000]}
+    fov, why = fov_from_exif(meta)
+    assert fov == pytest.approx(2 * np.degrees(np.arctan(12.0 / 24.0)), rel=1e-9)
+    assert "35 mm" in why
+    # portrait orientation: the same camera frame, rotated
+    fov_p, _ = fov_from_exif({**meta, "width": 2000, "height": 3000})
+    assert fov_p == pytest.approx(2 * np.degrees(np.arctan(18.0 / 24.0)), rel=1e-9)
+    # a square crop of a 3:2 frame: the 35 mm figure no longer describes the file
+    assert fov_from_exif({**meta, "width": 2000, "height": 2000})[0] is None
+    assert fov_from_exif({"width": 10, "height": 10})[0] is None
+
+
+def test_load_photo_reads_fov_from_exif(shared_data):
+    from envmap_jax.inverse.photo import load_photo
+
+    ph = load_photo(shared_data("probes", "olapietka_multiexposure", "raw1.jpg"))
+    # Sony ILCE-6400 at 19.8 mm, EXIF FocalLengthIn35mmFilm = 29, 1500 x 1000 (downsized
+    # from 6000 x 4000): 2 atan((43.27 / 2 * 1000 / 1802.8) / 29) = 44.96 deg.
+    assert ph.fov_deg == pytest.approx(44.96, abs=0.02)
+    assert ph.exposure_time == pytest.approx(0.1, rel=1e-6)
+
+
+def test_local_max_noise_follows_the_brightest_neighbour():
+    from envmap_jax.inverse.photo import local_max_noise
+
+    img = np.full((9, 9, 3), 0.1, np.float32)
+    img[4, 4] = [100.0, 50.0, 10.0]  # a sun
+    sig = np.full(img.shape, 0.01, np.float32)
+    out = local_max_noise(img, sig, 0.02, 3)
+    near = np.sqrt(0.01**2 + (0.02 * 100.0) ** 2)
+    far = np.sqrt(0.01**2 + (0.02 * 0.1) ** 2)
+    assert np.allclose(out[3:6, 3:6], near, rtol=1e-6)  # every pixel next to the sun, all channels
+    assert np.allclose(out[0, 0], far, rtol=1e-6)
+    assert np.allclose(local_max_noise(img, sig, 0.0, 3), sig)

@@ -208,7 +208,7 @@ def mitsuba_envmap_image(image: np.ndarray) -> np.ndarray:
 
 
 def mitsuba_probe_photo(env_image, ball: str = "chrome", size: int = 256, fov_deg: float = 20.0, fill: float = 0.85,
-                        spp: int = 64, seed: int = 0) -> tuple[np.ndarray, tuple[float, float, float]]:
+                        spp: int = 64, seed: int = 0, roughness: float = 0.0) -> tuple[np.ndarray, tuple[float, float, float]]:
     """A ``size`` x ``size`` HDR photo (linear, float64) of a unit ball under the lat-long
     ``env_image`` (H, W, 3), rendered by Mitsuba 3's path tracer (perspective camera on
     +Z looking at the ball, vertical fov ``fov_deg``, box filter, ``spp`` samples), and
@@ -216,6 +216,9 @@ def mitsuba_probe_photo(env_image, ball: str = "chrome", size: int = 256, fov_de
     over half the image height). ``ball``: ``"chrome"`` (Mitsuba's ``conductor`` with
     ``material = "Cr"``) or ``"mirror"`` (``material = "none"``). The camera frame is
     the world frame, so the fitted map is directly comparable with ``env_image``.
+    ``roughness`` > 0: a glossy ball, Mitsuba's ``roughconductor`` (same ``material``,
+    ``distribution = "ggx"``, ``alpha = roughness**2``: our perceptual roughness);
+    ``0`` renders the smooth ``conductor`` exactly as before.
     """
     variant = mitsuba_variant()
     import mitsuba as mi
@@ -223,6 +226,13 @@ def mitsuba_probe_photo(env_image, ball: str = "chrome", size: int = 256, fov_de
     presets = {"chrome": "Cr", "mirror": "none", "silver": "Ag", "aluminium": "Al", "gold": "Au"}
     if ball not in presets:
         raise ValueError(f"unknown ball {ball!r}; use one of {sorted(presets)}")
+    roughness = float(roughness)
+    if not (0.0 <= roughness <= 1.0):
+        raise ValueError(f"roughness must lie in [0, 1]; got {roughness}")
+    bsdf = {"type": "conductor", "material": presets[ball]}
+    if roughness > 0.0:
+        bsdf = {"type": "roughconductor", "material": presets[ball], "distribution": "ggx",
+                "alpha": roughness * roughness, "sample_visible": True}
     dist = probe_camera_distance(fov_deg, fill)
     mi.set_variant(variant)
     scene = mi.load_dict({
@@ -235,7 +245,7 @@ def mitsuba_probe_photo(env_image, ball: str = "chrome", size: int = 256, fov_de
             "sampler": {"type": "multijitter", "sample_count": spp},
         },
         "ball": {"type": "sphere", "center": [0.0, 0.0, 0.0], "radius": 1.0,
-                 "bsdf": {"type": "conductor", "material": presets[ball]}},
+                 "bsdf": bsdf},
         "env": {"type": "envmap", "bitmap": mi.Bitmap(mitsuba_envmap_image(np.asarray(env_image, np.float32)))},
     })
     img = np.array(mi.render(scene, spp=spp, seed=seed), np.float64)
@@ -262,29 +272,17 @@ def ldr_photo(hdr, exposure: float | None = None, key: float = 0.18, bits: int =
 
 
 def texel_window(radius_px: float, face: int, texels: float = 3.0) -> int:
-    """Odd window (pixels) spanning ``texels`` cube texels at the centre of a ball of
-    outline radius ``radius_px``: there a texel of ``pi / (2 S)`` radians covers
-    ``radius_px pi / (4 S)`` pixels (mirror-ball mapping ``rho = sin(theta / 2)``)."""
-    px = radius_px * math.pi / (4.0 * face)
-    return 2 * int(math.ceil(0.5 * texels * px)) + 1
+    """:func:`envmap_jax.inverse.fit.texel_window`."""
+    from .fit import texel_window as _tw
+
+    return _tw(radius_px, face, texels)
 
 
 def local_scale_sigma(linear, sigma, relative: float, window: int) -> np.ndarray:
-    """Per-pixel noise ``sqrt(sigma^2 + (relative * M)^2)``, ``M`` the maximum of the
-    photo (over channels) in a ``window`` x ``window`` neighbourhood.
+    """:func:`envmap_jax.inverse.photo.local_max_noise` (the noise model ``fit_probe`` uses)."""
+    from .photo import local_max_noise
 
-    Why: a cube map of face ``S`` cannot represent detail finer than a texel (a sun, an
-    edge), and its misfit to the photo spreads over the texel's whole footprint, at the
-    level of the brightest pixel there. Weighting by the pixel's *own* value instead
-    (``fit_probe(model_error=...)``) trusts the dark pixels around a sun 1000x more than
-    the sun and pushes the sun's texel down, losing most of its energy (measured: 70 %
-    of a clear-sky map's power).
-    """
-    from scipy.ndimage import maximum_filter
-
-    lin = np.asarray(linear, np.float64)
-    loc = maximum_filter(lin.max(axis=-1), size=int(window))[..., None]
-    return np.sqrt(np.asarray(sigma, np.float64) ** 2 + (relative * loc) ** 2).astype(np.float32)
+    return local_max_noise(linear, sigma, relative, window)
 
 
 def with_local_sigma(photo, relative: float, window: int):
@@ -294,7 +292,7 @@ def with_local_sigma(photo, relative: float, window: int):
     from .photo import Photo
 
     sig = local_scale_sigma(photo.linear, photo.sigma, relative, window)
-    return Photo(photo.linear, jnp.asarray(sig), photo.clipped, photo.exposure_time, photo.hdr, photo.source)
+    return Photo(photo.linear, jnp.asarray(sig), photo.clipped, photo.exposure_time, photo.hdr, photo.source, photo.fov_deg)
 
 
 def evaluate_fit(fit, true_latlong, camera, width: int = 64, spp: int = 4, materials=None,

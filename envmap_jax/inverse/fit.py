@@ -401,6 +401,8 @@ class MapFit(NamedTuple):
     solves: int
     history: list
     converged: bool
+    rule: str = "given"
+    gcv: Any = None
 
 
 def fit_map(
@@ -426,9 +428,13 @@ def fit_map(
     """Fit cube texels of face ``size`` to ``data`` (module doc for the objective).
 
     ``prior_weight``: a number (``lam``, dimensionless: the prior is written in units of
-    the map's radiance scale and the data in units of the noise) or ``"auto"``, the
+    the map's radiance scale and the data in units of the noise), ``"discrepancy"``: the
     discrepancy principle ``chi^2 = N`` searched over ``lam_range`` (at most
-    ``max_solves`` warm-started solves). ``solver``: ``"gn"`` (Gauss-Newton) or
+    ``max_solves`` warm-started solves), ``"gcv"``: generalised cross-validation on the
+    problem linearised at a first fit (:mod:`.regularization`), or ``"auto"``: the
+    discrepancy principle, and GCV where it cannot be met (``chi^2 / N > 1.5`` at the
+    smallest weight: model misfit, which the noise level does not describe). The rule
+    used is in ``MapFit.rule``. ``solver``: ``"gn"`` (Gauss-Newton) or
     ``"lm"`` (Levenberg-Marquardt), both matrix-free (``linear="relcg"``:
     :class:`RelativeCG`, ``"cg"``: lineax's CG, ``"qr"``: dense QR). Raises
     :class:`ConvergenceError`, stating the residual reached, when a solve produces
@@ -466,10 +472,27 @@ def fit_map(
         # least-squares fit (which is what IRLS does on its first pass).
         lam0 = prior_weight if not isinstance(prior_weight, str) else min(max(1e-2, lam_range[0]), lam_range[1])
         x_init, _ = run(float(lam0), x_init, cfg_linear._replace(loss="l2"))
+    rule = "given"
+    gcv = None
     if isinstance(prior_weight, str):
-        if prior_weight != "auto":
-            raise ValueError(f"prior_weight must be a number or 'auto'; got {prior_weight!r}")
-        x_fit, rec = _discrepancy_search(run, x_init, lam_range, max_solves)
+        if prior_weight not in ("auto", "discrepancy", "gcv"):
+            raise ValueError(f"prior_weight must be a number, 'auto', 'discrepancy' or 'gcv'; got {prior_weight!r}")
+        if prior_weight == "gcv":
+            x_fit, rec = (x_init, history[-1]) if history else run(min(max(1e-2, lam_range[0]), lam_range[1]), x_init)
+        else:
+            x_fit, rec = _discrepancy_search(run, x_init, lam_range, max_solves)
+            rule = "discrepancy principle chi2 = N"
+        pinned = rec["prior_weight"] <= lam_range[0] * 1.001 and rec["chi2"] > 1.5 * max(rec["num_data"], 1)
+        if prior_weight == "gcv" or (prior_weight == "auto" and pinned and rec["finite"]):
+            # The model cannot reach the noise level at any weight (misfit, not noise):
+            # the discrepancy principle is undefined there; GCV needs no noise level.
+            from .regularization import gcv_prior_weight
+            from .uncertainty import linearize_problem
+
+            lam_gcv, gcv = gcv_prior_weight(linearize_problem(prob, np.asarray(x_fit), cfg.loss, cfg.delta), lam_range)
+            rule = ("GCV (discrepancy unreachable: chi2/N = "
+                    f"{rec['chi2'] / max(rec['num_data'], 1):.3g} at the smallest weight)") if prior_weight == "auto" else "GCV"
+            x_fit, rec = run(lam_gcv, x_fit)
     else:
         x_fit, rec = run(float(prior_weight), x_init)
     if positivity and rec["finite"] and float(jnp.min(x_fit)) < 0.0:
@@ -490,6 +513,7 @@ def fit_map(
     return MapFit(
         cube=CubeMap(x_fit), prior_weight=rec["prior_weight"], chi2=rec["chi2"], num_data=rec["num_data"],
         steps=sum(h["steps"] for h in history), solves=len(history), history=history, converged=rec["converged"],
+        rule=rule, gcv=gcv,
     )
 
 
@@ -557,6 +581,49 @@ def _as_photo(p, response, clip_level, exposure_time=None):
     raise PhotoError(f"cannot use {type(p).__name__} as a photo: give a path or an envmap_jax.inverse.Photo")
 
 
+def texel_window(radius_px: float, face: int, texels: float = 3.0) -> int:
+    """Odd window (pixels) spanning ``texels`` cube texels at the centre of a ball of
+    outline radius ``radius_px``: there a texel of ``pi / (2 S)`` radians covers
+    ``radius_px pi / (4 S)`` pixels (mirror-ball mapping ``rho = sin(theta / 2)``)."""
+    px = radius_px * math.pi / (4.0 * face)
+    return 2 * int(math.ceil(0.5 * texels * px)) + 1
+
+
+def probe_data(photo, samples: ProbeSamples, *, model_error: float = 0.0, window: int = 1) -> ProbeData:
+    """The rows of the problem: the values, noise and censoring of ``samples``' pixels in ``photo``.
+
+    ``sigma^2 = sigma_photo^2 + (model_error * M)^2`` with ``M`` the photo's local maximum
+    over ``window`` x ``window`` pixels (:func:`~envmap_jax.inverse.photo.local_max_noise`):
+    the model's error (finite map resolution, a ball that is not ideal) scales with the
+    brightest detail nearby, not with the pixel itself. The noise is floored at ``1e-4``
+    of the median unclipped value (a noise-free synthetic photo stays well posed).
+    Raises :class:`PhotoError` when every ball pixel is clipped.
+    """
+    from .photo import local_max_noise
+
+    pix = np.asarray(samples.pixel)
+    lin = np.asarray(photo.linear).reshape(-1, 3)[pix]
+    cen = np.asarray(photo.clipped).reshape(-1, 3)[pix]
+    if cen.all():
+        raise PhotoError(f"every pixel on the ball in {photo.source} is clipped: there is nothing to fit")
+    if model_error > 0:
+        sig_img = local_max_noise(photo.linear, photo.sigma, model_error, window)
+    else:
+        sig_img = np.asarray(photo.sigma)
+    sig = np.asarray(sig_img, np.float64).reshape(-1, 3)[pix]
+    floor = 1e-4 * max(float(np.median(lin[~cen])) if (~cen).any() else 1.0, 1e-12)
+    sig = np.maximum(sig, floor).astype(np.float32)
+    return ProbeData(samples, jnp.asarray(lin), jnp.asarray(sig), jnp.asarray(cen))
+
+
+def concat_data(parts: list[ProbeData]) -> ProbeData:
+    """Join the rows of several photos (their samples carry the photo index) into one problem."""
+    from .model import concat_samples
+
+    return ProbeData(concat_samples([p.samples for p in parts]),
+                     *(jnp.concatenate([getattr(p, f) for p in parts]) for f in ("value", "sigma", "censored")))
+
+
 def fit_probe(
     photos,
     *,
@@ -571,13 +638,13 @@ def fit_probe(
     rotation=None,
     prior: str = "smooth",
     prior_weight: float | str = "auto",
-    loss: str = "huber",
+    loss: str = "auto",
     solver: str = "gn",
     spp: int = 2,
     margin: float | None = None,
     max_radius: int = 192,
     pixels_per_texel: float = 8.0,
-    model_error: float = 0.0,
+    model_error: float = 0.02,
     uncertainty: bool = True,
     progress: bool = False,
 ) -> FitResult:
@@ -587,13 +654,21 @@ def fit_probe(
     (several are merged as brackets of one view: same size, known exposure times).
     ``sphere``: ``"auto"`` (:func:`~envmap_jax.inverse.detect.detect_sphere`) or
     ``(cx, cy, r)`` in pixels. ``fov``: vertical field of view in degrees (perspective);
-    otherwise (or with ``orthographic=True``) the camera is taken as far away. ``ball``:
+    when not given, the photo's EXIF 35 mm-equivalent focal length gives it
+    (:func:`~envmap_jax.inverse.photo.fov_from_exif`), and without that (or with
+    ``orthographic=True``) the camera is taken as far away. ``ball``:
     ``"chrome"`` (default, Mitsuba's Cr Fresnel), ``"mirror"``, another conductor preset,
     ``NAME*SCALE`` for a tint, or a :class:`~envmap_jax.inverse.model.Ball`. ``size``: cube
     face size or ``"auto"`` (``pixels_per_texel`` ball pixels per texel, power of two).
     The photo is box-reduced so the ball radius is at most ``max_radius`` pixels.
-    ``model_error``: relative error added in quadrature to the noise (e.g. 0.02 for real
-    photos, whose ball is not an ideal sphere). ``rotation``: (3, 3) camera-to-map rotation.
+    ``model_error``: error relative to the local maximum added in quadrature to the noise
+    (:func:`probe_data`; default 0.02: a cube of finite resolution misplaces detail finer
+    than a texel, and real balls are not ideal spheres). ``loss``: ``"l2"``, ``"huber"``,
+    ``"cauchy"`` or ``"auto"``: l2 for one view (nothing in it contradicts itself, and a
+    robust loss would treat a sun finer than a texel as an outlier and drop its energy:
+    measured power ratio 0.3 against 1.25 with l2 on rooitou_park), Huber for several
+    views (where the photographer and the stand, seen in different directions in each
+    view, are the outliers). ``prior_weight``: see :func:`fit_map`. ``rotation``: (3, 3) camera-to-map rotation.
 
     Raises :class:`PhotoError`, :class:`~envmap_jax.errors.SphereNotFoundError` or
     :class:`ConvergenceError` (never returns a silently wrong map).
@@ -631,10 +706,13 @@ def fit_probe(
     else:
         circle = SphereCircle(*(float(v) for v in sphere))
         report["sphere"] = {"source": "given", "cx": circle.cx, "cy": circle.cy, "r": circle.r}
+    fov_source = "given"
+    if fov is None and not orthographic and photo.fov_deg is not None:
+        fov, fov_source = float(photo.fov_deg), "EXIF"
     if orthographic is None:
         orthographic = fov is None
     if not orthographic and fov is None:
-        raise ValueError("a perspective fit needs the field of view (fov)")
+        raise ValueError("a perspective fit needs the field of view (fov); the photo's EXIF does not give it")
 
     factor = max(1, int(math.ceil(circle.r / max_radius)))
     work = downsample_photo(photo, factor)
@@ -647,26 +725,25 @@ def fit_probe(
     if margin is None:
         margin = 1.0 if detection is not None else 0.5
     samples = ball_samples(view, ball_obj, spp=spp, margin=margin)
-    pix = np.asarray(samples.pixel)
-    lin = np.asarray(work.linear).reshape(-1, 3)[pix]
-    sig = np.asarray(work.sigma).reshape(-1, 3)[pix]
-    cen = np.asarray(work.clipped).reshape(-1, 3)[pix]
-    if cen.all():
-        raise PhotoError(f"every pixel on the ball in {photo.source} is clipped: there is nothing to fit")
-    sig = np.sqrt(sig.astype(np.float64) ** 2 + (model_error * lin.astype(np.float64)) ** 2)
-    sig = np.maximum(sig, 1e-4 * max(float(np.median(lin[~cen])) if (~cen).any() else 1.0, 1e-12)).astype(np.float32)
-    data = ProbeData(samples, jnp.asarray(lin), jnp.asarray(sig), jnp.asarray(cen))
     size_auto = choose_cube_size(samples.num_pixels, pixels_per_texel)
     face = size_auto if size == "auto" else int(size)
+    window = texel_window(wcircle.r, face)
+    data = probe_data(work, samples, model_error=model_error, window=window)
+    lin, sig, cen = (np.asarray(a) for a in (data.value, data.sigma, data.censored))
+    pix = np.asarray(samples.pixel)
     report["model"] = {
-        "camera": "orthographic" if orthographic else f"perspective fov {float(fov):g} deg", "ball": ball_obj.name,
+        "camera": "orthographic" if orthographic else f"perspective fov {float(fov):.4g} deg ({fov_source})", "ball": ball_obj.name,
         "ball_kind": ball_obj.kind, "tint": [float(v) for v in np.asarray(ball_obj.tint)], "map": "cube",
         "face_size": face, "face_size_auto": size_auto, "size_rule": f"largest power of two with >= {pixels_per_texel:g} ball pixels per texel",
         "working_downsample": factor, "ball_pixels": samples.num_pixels, "samples_per_pixel": spp * spp,
         "clipped_fraction": float(cen.mean()), "loss": loss, "prior": prior, "solver": solver,
     }
     report["noise_estimate"] = {"median_sigma": float(np.median(sig)), "relative": float(np.median(sig) / max(float(np.median(lin)), 1e-12)),
-                                "model_error": model_error}
+                                "model_error": model_error,
+                                "model_error_rule": f"relative to the local maximum over {window}x{window} pixels (3 texels)"}
+    if loss == "auto":
+        loss = "l2"
+        report["model"]["loss"] = "l2 (auto: one view)"
     t_prep = time.perf_counter()
     prob = make_problem(data, face)
     fit = fit_map(prob, prior_weight=prior_weight, solver=solver, loss=loss, prior=prior, progress=progress)
@@ -681,7 +758,9 @@ def fit_probe(
     resid = resid.reshape(work.height, work.width, 3)
     r_w = (model_val - lin) / sig
     active = (~cen) | (r_w < 0)
-    report["prior_weight"] = {"value": fit.prior_weight, "rule": "discrepancy principle chi2 = N" if prior_weight == "auto" else "given"}
+    report["prior_weight"] = {"value": fit.prior_weight, "rule": fit.rule}
+    if fit.gcv is not None:
+        report["prior_weight"]["gcv_curve"] = fit.gcv.to_dict()
     report["solve"] = {"iterations": fit.steps, "solves": fit.solves, "converged": fit.converged, "history": fit.history}
     report["residual"] = {"chi2_per_datum": float(np.sum(np.where(active, r_w**2, 0)) / max(active.sum(), 1)),
                           "rms_relative": float(np.sqrt(np.mean(np.square((model_val - lin)[~cen]))) / max(float(np.mean(lin[~cen])), 1e-12)) if (~cen).any() else None,

@@ -36,7 +36,8 @@ LDR_FORMATS = ("jpeg", "png", "tiff", "bmp", "targa", "webp", "pnm")
 class Photo(eqx.Module):
     """A linear photo: ``linear`` (H, W, 3) radiance, ``sigma`` (H, W, 3) noise std,
     ``clipped`` (H, W, 3) censored mask; ``exposure_time`` in seconds (None if unknown),
-    ``hdr`` whether the source was HDR, ``source`` a name for messages."""
+    ``hdr`` whether the source was HDR, ``source`` a name for messages, ``fov_deg`` the
+    vertical field of view from EXIF (:func:`fov_from_exif`; None if unknown)."""
 
     linear: Float[Array, "H W 3"]
     sigma: Float[Array, "H W 3"]
@@ -44,6 +45,7 @@ class Photo(eqx.Module):
     exposure_time: float | None = eqx.field(static=True, default=None)
     hdr: bool = eqx.field(static=True, default=True)
     source: str = eqx.field(static=True, default="<array>")
+    fov_deg: float | None = eqx.field(static=True, default=None)
 
     @property
     def height(self) -> int:
@@ -169,10 +171,39 @@ def load_photo(
     img, meta = read_image(path, linearize="none")
     is_ldr = str(meta.get("sample_type", "")).startswith(("uint", "int")) and meta.get("format") != "hdr"
     t = exposure_time if exposure_time is not None else meta.get("exposure_time")
-    return photo_from_array(
+    photo = photo_from_array(
         img, hdr=not is_ldr, response=response, clip_level=clip_level, bits=int(meta.get("bit_depth") or 8),
         exposure_time=t, noise=noise, source=os.fspath(path),
     )
+    fov, _ = fov_from_exif(meta)
+    return Photo(photo.linear, photo.sigma, photo.clipped, photo.exposure_time, photo.hdr, photo.source, fov)
+
+
+# Diagonal of the 36 x 24 mm frame: the "35 mm equivalent" focal length is defined by it
+# (CIPA DC-008, FocalLengthIn35mmFilm), so it is independent of the sensor's aspect ratio.
+_FULL_FRAME_DIAGONAL_MM = math.hypot(36.0, 24.0)
+
+
+def fov_from_exif(meta: dict) -> tuple[float | None, str]:
+    """Vertical field of view (degrees) of a photo from its EXIF metadata, and why / why not.
+
+    With ``f35`` the 35 mm-equivalent focal length (``Exif:FocalLengthIn35mmFilm``), the
+    image diagonal spans 43.27 mm at focal length ``f35``, so for a ``W x H`` image the
+    vertical half-extent is ``h = 43.27 / 2 * H / sqrt(W^2 + H^2)`` and
+    ``fov = 2 atan(h / f35)``. The physical focal length alone does not give it (the sensor
+    size is not in EXIF). A file whose aspect ratio differs from the camera's
+    (``Exif:PixelXDimension / PixelYDimension``) was cropped after capture, which the
+    35 mm figure does not know about: no field of view then. ``meta``: :func:`envmap_jax.io.read_image`'s.
+    """
+    f35 = meta.get("focal_length_35mm")
+    w, h = meta.get("width"), meta.get("height")
+    if not f35 or f35 <= 0 or not w or not h:
+        return None, "no 35 mm-equivalent focal length in EXIF"
+    px, py = (meta.get("exif_pixel_size") or [None, None])[:2]
+    if px and py and abs(math.log((px / py) / (w / h))) > 0.01 and abs(math.log((py / px) / (w / h))) > 0.01:
+        return None, f"the {w}x{h} file was cropped from the camera's {int(px)}x{int(py)} frame"
+    half = 0.5 * _FULL_FRAME_DIAGONAL_MM * h / math.hypot(w, h)
+    return math.degrees(2.0 * math.atan(half / f35)), f"EXIF 35 mm-equivalent focal length {f35:g} mm"
 
 
 def _hat(code):
@@ -239,8 +270,9 @@ def merge_brackets(photos: Sequence[Photo], exposure_times: Sequence[float] | No
     bound = (np.where(clip, lin, 0.0) / t).max(axis=0) * t0
     est = np.where(all_clipped, bound, est)
     sd = np.where(all_clipped, (sig / t).min(axis=0) * t0, np.sqrt(var))
+    fovs = {p.fov_deg for p in photos}
     return Photo(np.asarray(est, np.float32), np.asarray(sd, np.float32), all_clipped, float(t0), True,
-                 "merge(" + ", ".join(p.source for p in photos) + ")")
+                 "merge(" + ", ".join(p.source for p in photos) + ")", fovs.pop() if len(fovs) == 1 else None)
 
 
 def _measured_ratios(lin, clip, code) -> list[float | None]:
@@ -283,4 +315,23 @@ def downsample_photo(photo: Photo, factor: int) -> Photo:
     lin = blocks(photo.linear).astype(np.float64).mean(axis=(1, 3))
     sig = np.sqrt(np.square(blocks(photo.sigma).astype(np.float64)).sum(axis=(1, 3))) / factor**2
     clip = blocks(photo.clipped).any(axis=(1, 3))
-    return Photo(np.asarray(lin, np.float32), np.asarray(sig, np.float32), clip, photo.exposure_time, photo.hdr, photo.source)
+    return Photo(np.asarray(lin, np.float32), np.asarray(sig, np.float32), clip, photo.exposure_time, photo.hdr, photo.source,
+                 photo.fov_deg)
+
+
+def local_max_noise(linear, sigma, relative: float, window: int) -> np.ndarray:
+    """Per-pixel noise ``sqrt(sigma^2 + (relative * M)^2)``, ``M`` the photo's maximum (over
+    channels) in a ``window`` x ``window`` neighbourhood: a model error that scales with
+    the local maximum, not with the pixel's own value.
+
+    Why: a map of finite resolution (or a ball that is not an ideal sphere) cannot place
+    detail finer than its texel (a sun, an edge), and the misfit spreads over the texel's
+    footprint at the level of the brightest pixel there. A relative error on the pixel's
+    *own* value trusts the dark pixels around a sun 1000x more than the sun and pushes the
+    sun's texel down: measured, 70 % of a clear-sky map's power was lost that way.
+    """
+    from scipy.ndimage import maximum_filter
+
+    lin = np.asarray(linear, np.float64)
+    loc = maximum_filter(lin.max(axis=-1), size=int(window), mode="nearest")[..., None]
+    return np.sqrt(np.asarray(sigma, np.float64) ** 2 + (relative * loc) ** 2).astype(np.float32)

@@ -16,19 +16,43 @@ by a sparse LU factorisation of ``H`` (scipy), which costs one factorisation per
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from ..maps.cubemap import CubeMap
 from .fit import Problem, _data_residual, _edge_pairs_np
 
 
-def _hessian(problem: Problem, x: np.ndarray, lam: float, loss: str, delta: float):
+class LinearizedProblem(NamedTuple):
+    """The whitened problem linearised at a fitted map, per channel ``c`` (float64, scipy):
+    ``data[c] = A_c^T W_c A_c``, ``rhs[c] = A_c^T W_c y_c``, ``prior = D^T D`` (the seam-aware
+    graph Laplacian), ``weights`` (P, 3) the active rows' ``W`` (0 for satisfied censored
+    rows; IRLS-reduced for robust-loss outliers), ``ops[c] = A_c``, ``lam_unit`` the factor
+    turning ``lam`` into the Laplacian's weight (``1 / s_x^2``)."""
+
+    ops: list
+    weights: np.ndarray
+    values: np.ndarray
+    data: list
+    rhs: list
+    prior: object
+    lam_unit: float
+
+    def hessian(self, c: int, lam: float):
+        """``H_c = A_c^T W_c A_c + lam / s_x^2 D^T D`` (CSC)."""
+        return (self.data[c] + lam * self.lam_unit * self.prior).tocsc()
+
+
+def linearize_problem(problem: Problem, x: np.ndarray, loss: str = "l2", delta: float = 3.0) -> LinearizedProblem:
+    """The active set and robust weights at ``x``, and the sparse normal-equation pieces
+    (see :class:`LinearizedProblem` and the module doc)."""
     import jax.numpy as jnp
     import scipy.sparse as sp
 
     size = problem.size
     n = 6 * size * size
-    args = problem.args(lam)
+    args = problem.args(1.0)
     r = np.asarray(_data_residual(jnp.asarray(x, jnp.float32), args))
     censored = np.asarray(problem.censored)
     active = (~censored) | (r < 0)
@@ -39,18 +63,20 @@ def _hessian(problem: Problem, x: np.ndarray, lam: float, loss: str, delta: floa
     rows = np.asarray(problem.op.rows)
     cols = np.asarray(problem.op.cols)
     vals = np.asarray(problem.op.vals, np.float64)
+    y = np.asarray(problem.value, np.float64)
     pairs = _edge_pairs_np(size)
     e = pairs.shape[0]
     d = sp.csr_matrix(
         (np.concatenate([np.ones(e), -np.ones(e)]), (np.tile(np.arange(e), 2), np.concatenate([pairs[:, 0], pairs[:, 1]]))),
         shape=(e, n),
     )
-    lam_x = float(lam) / float(problem.map_scale) ** 2
-    out = []
+    ops, data, rhs = [], [], []
     for c in range(3):
         a = sp.csr_matrix((vals[:, c], (rows, cols)), shape=(problem.op.num_pixels, n))
-        out.append((a.T @ sp.diags(w[:, c]) @ a + lam_x * (d.T @ d)).tocsc())
-    return out
+        ops.append(a)
+        data.append((a.T @ sp.diags(w[:, c]) @ a).tocsc())
+        rhs.append(a.T @ (w[:, c] * y[:, c]))
+    return LinearizedProblem(ops, w, y, data, rhs, (d.T @ d).tocsc(), 1.0 / float(problem.map_scale) ** 2)
 
 
 def posterior_std(
@@ -71,7 +97,8 @@ def posterior_std(
 
     size = problem.size
     n = 6 * size * size
-    hs = _hessian(problem, np.asarray(cube.faces), prior_weight, loss, delta)
+    lin = linearize_problem(problem, np.asarray(cube.faces), loss, delta)
+    hs = [lin.hessian(c, prior_weight) for c in range(3)]
     if method == "auto":
         method = "exact" if n <= exact_limit else "hutchinson"
     var = np.zeros((n, 3))

@@ -1,0 +1,143 @@
+"""Choosing the prior weight by generalised cross-validation (GCV).
+
+The discrepancy principle (:func:`envmap_jax.inverse.fit.fit_map`, ``chi^2(lam) = N``)
+needs the noise level to be right. When the model cannot reach it at any weight (a sun
+finer than a texel, a ball that is not an ideal sphere: ``chi^2 / N > 1`` even at
+``lam -> 0``), it pins at the smallest weight and the map fills with noise. GCV (Golub,
+Heath & Wahba 1979) does not need the noise level: for the problem linearised at a fit
+(:func:`~envmap_jax.inverse.uncertainty.linearize_problem`; the active set of censored
+rows and the robust IRLS weights held fixed),
+
+    x_lam = H_lam^-1 A^T W y,   H_lam = A^T W A + lam / s_x^2 D^T D,
+    GCV(lam) = N chi^2(lam) / (N - dof(lam))^2,
+    chi^2(lam) = |W^1/2 (A x_lam - y)|^2,   dof(lam) = tr(H_lam^-1 A^T W A)
+
+summed over the three channels (one ``lam`` for all), ``N`` the active rows. ``dof`` is
+the trace of the influence matrix ``W^1/2 A H^-1 A^T W^1/2``, computed exactly (dense)
+for small maps, else by Hutchinson's estimator ``mean_k v_k^T H^-1 (A^T W A) v_k`` with
+the same Rademacher probes at every ``lam`` (so the curve is smooth in ``lam``). Every
+solve is a sparse LU factorisation of ``H_lam`` (scipy): direct, so the curve does not
+depend on an iterative solver's tolerance.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from .uncertainty import LinearizedProblem
+
+
+class GCVCurve(NamedTuple):
+    """GCV evaluated at prior weights ``lams`` (ascending): ``gcv``, ``chi2`` (whitened
+    residual), ``dof`` (effective number of parameters), ``num_data`` (active rows)."""
+
+    lams: np.ndarray
+    gcv: np.ndarray
+    chi2: np.ndarray
+    dof: np.ndarray
+    num_data: int
+
+    def to_dict(self) -> dict:
+        return {"prior_weight": self.lams.tolist(), "gcv": self.gcv.tolist(), "chi2": self.chi2.tolist(),
+                "dof": self.dof.tolist(), "num_data": self.num_data}
+
+
+def _gcv_point(lin: LinearizedProblem, lam: float, probes: np.ndarray | None) -> tuple[float, float]:
+    """``(chi^2, dof)`` at one ``lam`` (all channels)."""
+    import scipy.sparse.linalg as spla
+
+    chi2 = 0.0
+    dof = 0.0
+    for c in range(3):
+        h = lin.hessian(c, lam)
+        n = h.shape[0]
+        # Texels no row sees and no prior couples (lam = 0) make H singular; a ridge far
+        # below any data or prior curvature keeps the factorisation defined.
+        ridge = 1e-10 * max(float(h.diagonal().max()), 1e-30)
+        h = h + ridge * _identity(n)
+        lu = spla.splu(h)
+        x = lu.solve(np.asarray(lin.rhs[c], np.float64))
+        r = lin.ops[c] @ x - lin.values[:, c]
+        chi2 += float(np.sum(lin.weights[:, c] * r * r))
+        if probes is None:
+            dof += float(np.trace(lu.solve(lin.data[c].toarray())))
+        else:
+            dof += float(np.mean(np.sum(probes * lu.solve(lin.data[c] @ probes), axis=0)))
+    return chi2, dof
+
+
+def gcv_curve(lin: LinearizedProblem, lams, *, probes: int = 16, exact_limit: int = 1536, seed: int = 0) -> GCVCurve:
+    """GCV at each prior weight in ``lams`` (module doc); exact traces when the map has
+    at most ``exact_limit`` texels per channel, else ``probes`` Hutchinson probes."""
+    lams = np.sort(np.asarray(lams, np.float64).ravel())
+    n = lin.prior.shape[0]
+    v = None
+    if n > exact_limit:
+        v = np.random.default_rng(seed).choice([-1.0, 1.0], size=(n, int(probes)))
+    num = int(np.sum(lin.weights > 0))
+    pts = [_gcv_point(lin, float(lam), v) for lam in lams]
+    chi2 = np.array([p[0] for p in pts])
+    dof = np.array([p[1] for p in pts])
+    den = np.maximum(num - dof, 1e-9 * num)
+    return GCVCurve(lams, num * chi2 / den**2, chi2, dof, num)
+
+
+def gcv_prior_weight(
+    lin: LinearizedProblem,
+    lam_range: tuple[float, float] = (1e-6, 1e3),
+    *,
+    points: int = 10,
+    refine: int = 4,
+    probes: int = 16,
+    exact_limit: int = 1536,
+    seed: int = 0,
+) -> tuple[float, GCVCurve]:
+    """The GCV-minimising prior weight in ``lam_range`` and the curve it was read from.
+
+    ``points`` log-spaced weights, then ``refine`` golden-section steps (in ``log lam``)
+    in the bracket around the best grid point. A minimum at the end of the range is
+    returned as is (the curve, in the report, shows it).
+    """
+    lo, hi = math.log(lam_range[0]), math.log(lam_range[1])
+    grid = np.exp(np.linspace(lo, hi, int(points)))
+    curve = gcv_curve(lin, grid, probes=probes, exact_limit=exact_limit, seed=seed)
+    k = int(np.argmin(curve.gcv))
+    lams, vals = list(curve.lams), list(curve.gcv)
+    chi2, dof = list(curve.chi2), list(curve.dof)
+    if 0 < k < len(grid) - 1 and refine > 0:
+        a, b = math.log(grid[k - 1]), math.log(grid[k + 1])
+        g = (math.sqrt(5.0) - 1.0) / 2.0
+        cache: dict[float, float] = {}
+
+        def f(t):
+            if t not in cache:
+                c = gcv_curve(lin, [math.exp(t)], probes=probes, exact_limit=exact_limit, seed=seed)
+                cache[t] = float(c.gcv[0])
+                lams.append(float(c.lams[0]))
+                vals.append(float(c.gcv[0]))
+                chi2.append(float(c.chi2[0]))
+                dof.append(float(c.dof[0]))
+            return cache[t]
+
+        c, d = b - g * (b - a), a + g * (b - a)
+        for _ in range(int(refine)):
+            if f(c) < f(d):
+                b, d = d, c
+                c = b - g * (b - a)
+            else:
+                a, c = c, d
+                d = a + g * (b - a)
+    order = np.argsort(lams)
+    full = GCVCurve(np.asarray(lams)[order], np.asarray(vals)[order], np.asarray(chi2)[order],
+                    np.asarray(dof)[order], curve.num_data)
+    best = float(full.lams[int(np.argmin(full.gcv))])
+    return best, full
+
+
+def _identity(n):
+    import scipy.sparse as sp
+
+    return sp.identity(n, format="csc")
