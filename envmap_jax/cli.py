@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -179,8 +180,16 @@ def _cmd_fit(args) -> int:
         if size < 1:
             raise _UsageError(f"--size must be a positive integer or 'auto', got {args.size!r}")
     photos = args.photos[0] if len(args.photos) == 1 else list(args.photos)
+    prior_weight = args.prior_weight
+    if prior_weight not in ("auto", "discrepancy", "gcv"):
+        prior_weight = _floats(prior_weight, 1, "--prior-weight")[0]
+        if not (prior_weight >= 0 and math.isfinite(prior_weight)):
+            raise _UsageError(f"--prior-weight must be auto, discrepancy, gcv or a number >= 0; got {args.prior_weight!r}")
+    if not (args.model_error >= 0 and math.isfinite(args.model_error)):
+        raise _UsageError(f"--model-error must be a number >= 0; got {args.model_error}")
     result = fit_probe(photos, size=size, sphere=sphere, fov=args.fov, orthographic=args.orthographic or None,
-                       ball=args.ball, model_error=args.model_error, progress=args.progress)
+                       ball=args.ball, model_error=args.model_error, progress=args.progress, loss=args.loss,
+                       prior_weight=prior_weight)
     write_envmap(args.out, result.map, protect=args.photos)
     write_envmap(std_path, result.uncertainty, protect=args.photos)
     write_image(resid_path, np.nan_to_num(np.asarray(result.residual), nan=0.0), protect=args.photos)
@@ -262,7 +271,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--ball", default="chrome", help="chrome (default), mirror, another conductor, NAME*SCALE")
     s.add_argument("--report", default=None, metavar="F", help="JSON report of the fit")
     s.add_argument("--model-error", type=float, default=0.02,
-                   help="relative model error added to the noise (real balls are not ideal spheres)")
+                   help="model error relative to the local maximum, added to the noise (default 0.02)")
+    s.add_argument("--loss", default="auto", choices=["auto", "l2", "huber", "cauchy"],
+                   help="data loss (auto: l2 for one view, huber for several)")
+    s.add_argument("--prior-weight", default="auto", metavar="W",
+                   help="smoothness weight: auto (discrepancy principle, GCV where it cannot be met), discrepancy, gcv, or a number")
     s.add_argument("--progress", action="store_true", help="print the solver's progress")
     s.set_defaults(func=_cmd_fit)
 

@@ -102,7 +102,8 @@ def run_demo(out: str = "demo_out") -> dict:
     print(f"   detected the ball at ({sph['cx']:.2f}, {sph['cy']:.2f}), radius {sph['r']:.2f} px "
           f"(rendered at ({n / 2:.2f}, {n / 2:.2f}), radius {0.42 * n:.2f}), confidence {sph.get('confidence', float('nan')):.2f}")
     print(f"   fitted a 6x{fit_summary['face_size']}^2 map in {fit_summary['time_s']:.1f} s "
-          f"({fit_summary['iterations']} iterations, prior weight {fit_summary['prior_weight']:.3g})")
+          f"({fit_summary['iterations']} iterations, prior weight {fit_summary['prior_weight']:.3g}: "
+          f"{fit_summary['prior_weight_rule'].split(' (')[0]})")
     print(f"   over the {100 * fit_summary['seen_fraction']:.0f}% of texels the photo determines: median relative "
           f"error {100 * fit_summary['median_relative_error']:.1f}%, 90th percentile "
           f"{100 * fit_summary['p90_relative_error']:.1f}%")

@@ -838,6 +838,7 @@ def demo_fit(size: int = 256, face: int = 16, noise: float = 0.01, seed: int = 0
         "median_relative_error": float(np.median(rel)), "p90_relative_error": float(np.percentile(rel, 90)),
         "log_rmse": log_rmse, "saturated_texels_lower_bound_ok": float(np.mean(est[bright & seen] >= 0.5)) if (bright & seen).any() else None,
         "unseen_std_over_seen_std": unseen_ratio, "prior_weight": res.report["prior_weight"]["value"],
+        "prior_weight_rule": res.report["prior_weight"]["rule"],
         "iterations": res.report["solve"]["iterations"], "time_s": time.perf_counter() - t0,
         "detected_sphere": res.report["sphere"],
     }
