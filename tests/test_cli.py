@@ -183,3 +183,15 @@ def test_fit_command_on_a_rendered_photo(tmp_path):
     write_image(tmp_path / "flat.png", np.full((64, 64, 3), 0.3, np.float32))
     r = run("fit", tmp_path / "flat.png", "--out", tmp_path / "none.exr", cwd=tmp_path)
     assert r.returncode == 2 and "error" in r.stderr and not (tmp_path / "none.exr").exists()
+
+
+def test_fit_command_rejects_bad_options(tmp_path):
+    """Bad option values: one clear line, exit 2, before any work and with no output."""
+    from envmap_jax.io import write_image
+
+    write_image(tmp_path / "p.png", np.full((32, 32, 3), 0.3, np.float32))
+    for opts, msg in [(["--prior-weight", "lots"], "prior-weight"), (["--prior-weight", "-1"], "prior-weight"),
+                      (["--model-error", "-0.1"], "model-error"), (["--loss", "l7"], "loss")]:
+        r = run("fit", tmp_path / "p.png", "--out", tmp_path / "o.exr", *opts, cwd=tmp_path)
+        assert r.returncode == 2 and msg in r.stderr, (opts, r.stderr)
+        assert not (tmp_path / "o.exr").exists()
