@@ -19,11 +19,13 @@
 # $$y_p = \frac1K \sum_k F(\cos_k)\, L(r_k) + \text{noise}, \qquad L(r) = \text{bilinear cube lookup}$$
 #
 # over `K` sub-pixel samples with mirror direction `r_k` and the chrome Fresnel factor `F`.
-# `fit_probe` finds cube texels `x ≥ 0` minimising a robust (Huber) whitened data term
+# `fit_probe` finds cube texels `x ≥ 0` minimising a whitened data term (least squares for
+# one view; Huber for several, where the photographer is an outlier)
 # `Σ_p ρ((A x − y)_p / σ_p)` plus a smoothness prior `λ Σ_edges ((x_i − x_j)/s)²` on the
 # seam-aware 4-neighbour graph of the cube (which fills directions nobody saw by harmonic
 # interpolation). Clipped pixels only say `y_p ≤ (A x)_p` and enter as one-sided residuals
-# (censoring). `λ` follows the discrepancy principle (`χ² = N`), the solve is matrix-free
+# (censoring). `λ` follows the discrepancy principle (`χ² = N`), or generalised
+# cross-validation where the model cannot reach the noise level; the solve is matrix-free
 # Gauss–Newton (optimistix + a CG that works in float32), and the uncertainty is the
 # Laplace approximation: the per-texel standard deviation `sqrt(diag H⁻¹)` of the
 # Gauss–Newton Hessian `H = AᵀWA + λ'DᵀD`.
@@ -112,7 +114,8 @@ print_table([(k, v) for k, v in [
     ("face size (used / data-supported)", f"{rep['model']['face_size']} / {rep['model']['face_size_auto']}"),
     ("ball pixels used", rep["model"]["ball_pixels"]),
     ("clipped fraction of those", rep["model"]["clipped_fraction"]),
-    ("prior weight λ (discrepancy principle)", rep["prior_weight"]["value"]),
+    ("prior weight λ", rep["prior_weight"]["value"]),
+    ("chosen by", rep["prior_weight"]["rule"]),
     ("Gauss-Newton steps / solves", f"{rep['solve']['iterations']} / {rep['solve']['solves']}"),
     ("χ² per datum", rep["residual"]["chi2_per_datum"]),
     ("rms relative residual", rep["residual"]["rms_relative"]),
@@ -214,8 +217,10 @@ plt.show()
 # reflects `θ_rim = 153°` from the view axis. For a pinhole camera the rim of a ball of
 # angular radius α reflects `180° − α`, so `α = 27°` and, for an outline of radius `R` in an
 # image of height `H`, the vertical field of view is `2 atan((H/2) / R · tan α)`.
-# `model_error = 0.05` adds 5 % of each pixel in quadrature to its noise: a sculpture
-# is not an ideal chrome sphere.
+# `model_error = 0.05` adds 5 % of the local maximum (over about three texels) in quadrature
+# to each pixel's noise: a sculpture is not an ideal chrome sphere, and a map of finite
+# resolution misplaces detail finer than a texel, by an amount that scales with the
+# brightest detail nearby rather than with the pixel itself.
 #
 # Without the data folder, the everett_kitchen2 crops are tried, and without those the cell
 # says so and stops.
@@ -262,6 +267,7 @@ if real is not None:
         ("clipped fraction", rep["model"]["clipped_fraction"]),
         ("relative noise (median σ / median pixel)", rep["noise_estimate"]["relative"]),
         ("prior weight λ", rep["prior_weight"]["value"]),
+        ("chosen by", rep["prior_weight"]["rule"]),
         ("Gauss-Newton steps / solves", f"{rep['solve']['iterations']} / {rep['solve']['solves']}"),
         ("χ² per datum", rep["residual"]["chi2_per_datum"]),
         ("rms relative residual", rep["residual"]["rms_relative"]),
@@ -300,9 +306,10 @@ if real is not None:
 # %% [markdown]
 # The residual of the real photo is structured, not noise: a 6×16² map (texels of about 6°)
 # cannot hold the skyscrapers' edges that a 180-pixel ball resolves, and the sculpture is
-# neither a perfect sphere nor exactly chromium. So `χ²` per datum stays well above 1, the
-# discrepancy principle cannot reach `χ² = N` and `λ` ends where the search stops (the
-# report says which). The recovered map's large-scale light (the bright sky, the dark
+# neither a perfect sphere nor exactly chromium. Where `χ²` per datum stays well above 1
+# even at the smallest weight, the discrepancy principle cannot reach `χ² = N` and
+# `fit_probe` picks `λ` by generalised cross-validation instead, which needs no noise level
+# (the report says which rule it used). The recovered map's large-scale light (the bright sky, the dark
 # ground and buildings) is what a 16² map can carry; the uncertainty map is lowest where the
 # ball sees the scene head-on and grows toward −Z, behind the ball, where the coloured
 # blotches of the recovered map sit (directions seen only at the rim, at grazing angles).
