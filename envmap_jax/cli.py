@@ -266,7 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--size", default="auto")
     s.add_argument("--sphere", default="auto", metavar="CX,CY,R")
     g = s.add_mutually_exclusive_group()
-    g.add_argument("--fov", type=float, default=None, help="the photo's vertical field of view in degrees")
+    g.add_argument("--fov", type=float, default=None, help="the photo's vertical field of view in degrees (default: from EXIF, else orthographic)")
     g.add_argument("--orthographic", action="store_true")
     s.add_argument("--ball", default="chrome", help="chrome (default), mirror, another conductor, NAME*SCALE")
     s.add_argument("--report", default=None, metavar="F", help="JSON report of the fit")

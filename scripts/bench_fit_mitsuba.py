@@ -8,11 +8,11 @@ For each Poly Haven map (area-averaged to a small lat-long first):
        chrome-ldr   the chrome photo exposed (median ball pixel -> 0.18), clipped at 1,
                     8-bit sRGB; the ball found automatically (detect_sphere), clipped
                     pixels censored (lower bounds).
-  2. envmap_jax.fit_probe (face size by its own rule, prior weight by the discrepancy
-     principle). Mitsuba's photos are noise free, so the noise model is the map's
-     representation error: 2 % of the local maximum over ~3 texels
-     (envmap_jax.inverse.evaluate.local_scale_sigma; see its doc for why not 2 % of the
-     pixel itself, fit_probe's model_error).
+  2. envmap_jax.fit_probe with its defaults (face size by its own rule; prior weight by
+     the discrepancy principle, or GCV where chi^2 = N cannot be reached; l2 loss for one
+     view). Mitsuba's photos are noise free, so the noise is fit_probe's model error:
+     2 % of the local maximum over ~3 texels (envmap_jax.inverse.photo.local_max_noise;
+     see its doc for why not 2 % of the pixel itself).
   3. The recovered map against the truth over the texels the posterior std calls
      observed (PSNR after a log-space exposure scale, log-RMSE, power ratio), and the
      three-sphere protocol: diffuse (albedo 0.8), GGX perceptual roughness 0.3
@@ -67,7 +67,6 @@ def run_case(truth, kind: str, photo_size: int, render_size: int, spp: int, loss
     hdr, circle = E.mitsuba_probe_photo(truth, ball, photo_size, FOV, FILL, spp)
     t_render = time.perf_counter() - t0
     face = choose_cube_size(int(math.pi * circle[2] ** 2))
-    window = E.texel_window(circle[2], face)
     row = {"kind": kind, "photo_size": photo_size, "true_circle": list(circle), "mitsuba_render_s": t_render}
     if kind.endswith("ldr"):
         # Expose for the ball (median ball pixel -> 0.18): the sun and bright sky clip.
@@ -83,10 +82,9 @@ def run_case(truth, kind: str, photo_size: int, render_size: int, spp: int, loss
         photo = photo_from_array(hdr.astype(np.float32), hdr=True, source=f"{kind}.exr")
         sphere = circle
         shown = None
-    photo = E.with_local_sigma(photo, rel, window)
     t1 = time.perf_counter()
     try:
-        fit = fit_probe(photo, size=face, sphere=sphere, fov=FOV, ball=ball, model_error=0.0, loss=loss)
+        fit = fit_probe(photo, size=face, sphere=sphere, fov=FOV, ball=ball, model_error=rel, loss=loss)
     except SphereNotFoundError as exc:
         row["error"] = f"SphereNotFoundError: {exc}"
         return row, None
@@ -94,6 +92,7 @@ def run_case(truth, kind: str, photo_size: int, render_size: int, spp: int, loss
     rep = fit.report
     row.update({
         "face_size": rep["model"]["face_size"], "prior_weight": rep["prior_weight"]["value"],
+        "prior_weight_rule": rep["prior_weight"]["rule"], "loss": rep["model"]["loss"],
         "chi2_per_datum": rep["residual"]["chi2_per_datum"], "iterations": rep["solve"]["iterations"],
         "clipped_fraction_ball": rep["model"]["clipped_fraction"], "sphere": rep["sphere"],
         "fit_time_breakdown_s": rep["time_s"],
@@ -164,7 +163,7 @@ def main(argv=None):
     ap.add_argument("--out", default=str(ROOT / "notebooks" / "results"))
     ap.add_argument("--maps", default=",".join(MAPS))
     ap.add_argument("--kinds", default="chrome-hdr,mirror-hdr,chrome-ldr")
-    ap.add_argument("--loss", default="l2", help="fit_probe loss (huber treats a sun as an outlier)")
+    ap.add_argument("--loss", default="auto", help="fit_probe loss (auto = l2 for one view; huber treats a sun as an outlier)")
     args = ap.parse_args(argv)
     from envmap_jax.inverse import evaluate as E
 
