@@ -181,10 +181,10 @@ def _cmd_fit(args) -> int:
             raise _UsageError(f"--size must be a positive integer or 'auto', got {args.size!r}")
     photos = args.photos[0] if len(args.photos) == 1 else list(args.photos)
     prior_weight = args.prior_weight
-    if prior_weight not in ("auto", "discrepancy", "gcv"):
+    if prior_weight not in ("auto", "discrepancy", "gcv", "misfit"):
         prior_weight = _floats(prior_weight, 1, "--prior-weight")[0]
         if not (prior_weight >= 0 and math.isfinite(prior_weight)):
-            raise _UsageError(f"--prior-weight must be auto, discrepancy, gcv or a number >= 0; got {args.prior_weight!r}")
+            raise _UsageError(f"--prior-weight must be auto, discrepancy, gcv, misfit or a number >= 0; got {args.prior_weight!r}")
     if not (args.model_error >= 0 and math.isfinite(args.model_error)):
         raise _UsageError(f"--model-error must be a number >= 0; got {args.model_error}")
     result = fit_probe(photos, size=size, sphere=sphere, fov=args.fov, orthographic=args.orthographic or None,
@@ -275,7 +275,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--loss", default="auto", choices=["auto", "l2", "huber", "cauchy"],
                    help="data loss (auto: l2 for one view, huber for several)")
     s.add_argument("--prior-weight", default="auto", metavar="W",
-                   help="smoothness weight: auto (discrepancy principle, GCV where it cannot be met), discrepancy, gcv, or a number")
+                   help="smoothness weight: auto (discrepancy principle; the smallest weight where it cannot be met), discrepancy, gcv, misfit, or a number")
     s.add_argument("--progress", action="store_true", help="print the solver's progress")
     s.set_defaults(func=_cmd_fit)
 

@@ -124,7 +124,7 @@ def test_discrepancy_principle_hits_chi2_target():
     per = fit.chi2 / fit.num_data
     assert 0.8 < per < 1.25, (per, fit.history)
     # the target is a real constraint: a heavy prior misses it
-    heavy = F.fit_map(prob, prior_weight=1e2, loss="l2", raise_on_failure=False)
+    heavy = F.fit_map(prob, prior_weight=1e4, loss="l2", raise_on_failure=False)
     assert heavy.chi2 / heavy.num_data > 1.5
 
 

@@ -42,7 +42,7 @@ def test_gcv_matches_dense_bruteforce():
         for c in range(3):
             a = lin.ops[c].toarray()
             w = lin.weights[:, c]
-            h = a.T @ (w[:, None] * a) + lam * lin.lam_unit * lin.prior.toarray()
+            h = a.T @ (w[:, None] * a) + lam * lin.lam_unit * lin.priors[c].toarray()
             infl = (np.sqrt(w)[:, None] * a) @ np.linalg.solve(h, a.T * np.sqrt(w)[None, :])
             xs = np.linalg.solve(h, a.T @ (w * lin.values[:, c]))
             chi2 += float(np.sum(w * (a @ xs - lin.values[:, c]) ** 2))
@@ -90,15 +90,25 @@ def test_gcv_choice_is_close_to_the_best_map():
     assert curve.lams[0] < lam < curve.lams[-1]
 
 
-def test_auto_falls_back_to_gcv_when_discrepancy_is_unreachable():
+def test_auto_when_discrepancy_is_unreachable_and_the_misfit_rule():
     """A model error the noise does not describe (the noise given 10x too small):
-    chi^2 / N cannot reach 1, the discrepancy rule would pin at the smallest weight."""
-    truth, prob = _problem(64, 8, 0.02)
+    chi^2 / N cannot reach 1; ``auto`` says so and keeps the smallest weight, ``misfit``
+    takes the largest weight within one chi^2 standard deviation of the best fit."""
+    from envmap_jax.inverse.regularization import misfit_prior_weight
+
+    _, prob = _problem(64, 8, 0.02)
     small = prob._replace(sigma=prob.sigma * 0.1, h_data=prob.h_data * 100.0)
-    fit = F.fit_map(small, prior_weight="auto", loss="l2")
-    assert fit.rule.startswith("GCV"), fit.rule
-    assert fit.gcv is not None and fit.prior_weight > 1e-6
-    ok = F.fit_map(prob, prior_weight="auto", loss="l2")
+    fit = F.fit_map(small, prior_weight="auto", loss="l2", prior="smooth")
+    assert fit.rule.startswith("smallest weight"), fit.rule
+    assert fit.prior_weight == pytest.approx(1e-6)
+    lin = linearize_problem(small, np.asarray(fit.cube.faces), "l2")
+    lam, curve = misfit_prior_weight(lin)
+    got = gcv_curve(lin, [lam]).chi2[0]
+    assert got == pytest.approx(curve["target_chi2"], rel=2e-3)
+    assert curve["chi2"][0] < curve["target_chi2"] < curve["chi2"][-1]
+    g = F.fit_map(small, prior_weight="gcv", loss="l2", prior="smooth")
+    assert g.rule == "GCV" and g.gcv is not None
+    ok = F.fit_map(prob, prior_weight="auto", loss="l2", prior="smooth")
     assert ok.rule.startswith("discrepancy"), ok.rule
     with pytest.raises(ValueError, match="prior_weight"):
         F.fit_map(prob, prior_weight="lcurve")

@@ -12,8 +12,14 @@ The problem (see :mod:`.model`): find cube texels ``x >= 0`` (6, S, S, 3) minimi
   Gauss-Newton applies unchanged; near ``r = 0`` it is ``r`` itself (double ``where``).
 * ``E`` the seam-aware 4-neighbour graph of the cube's texels (:func:`edge_pairs`): its
   quadratic form is the graph Laplacian, so directions never seen (behind the ball) are
-  filled by harmonic interpolation, not invented. ``phi`` is quadratic (``"smooth"``) or
-  Huber (``"tv"``, edge-preserving: suns stay sharp). ``s_x`` is the map's radiance scale.
+  filled by harmonic interpolation, not invented. ``phi`` is quadratic (``"smooth"``),
+  quadratic relative to the brightness (``"relative"``, the default: edge ``(i, j)``
+  weighted by ``(s_x / (s_x + m_ij))^2`` with ``m_ij`` the mean of the two texels in a
+  first least-squares fit, so the prior penalises *relative* changes, like a prior on
+  log-radiance gradients, and a sun 1e4 times the scale costs nothing to keep: with the
+  plain quadratic prior the discrepancy weight smeared a Mitsuba-rendered sun away,
+  power ratio 0.34) or Huber (``"tv"``, edge-preserving). ``s_x`` is the map's radiance
+  scale.
 * ``lam`` is chosen by the discrepancy principle (Morozov): the smallest-regret ``lam``
   with ``chi^2(lam) = sum_p (A x_lam - y)_p^2 / sigma_p^2 = N`` (secant search in log-log,
   warm-started), or given.
@@ -219,7 +225,7 @@ class _Config(NamedTuple):
     solver: str = "gn"
     loss: str = "huber"
     delta: float = 3.0
-    prior: str = "smooth"
+    prior: str = "relative"
     prior_delta: float = 0.05
     positivity: bool = True
     max_steps: int = 10
@@ -244,6 +250,7 @@ class _Args(eqx.Module):
     lam: Float[Array, ""]
     tau: Float[Array, ""]
     map_scale: Float[Array, ""]
+    edge_w: Float[Array, "E 3"]  # per-edge prior weights (1: the plain quadratic prior)
 
 
 def _map_from_z(z, args: _Args, cfg: _Config):
@@ -258,11 +265,11 @@ def _data_residual(x, args: _Args):
 
 
 def _prior_residual(x, args: _Args, cfg: _Config):
-    d = edge_differences(x) / args.map_scale
+    d = edge_differences(x) / args.map_scale * jnp.sqrt(args.edge_w)
     if cfg.prior == "tv":
         d = robust_residual(d, "huber", cfg.prior_delta)
-    elif cfg.prior != "smooth":
-        raise ValueError(f"unknown prior {cfg.prior!r}; use 'smooth' or 'tv'")
+    elif cfg.prior not in ("smooth", "relative"):
+        raise ValueError(f"unknown prior {cfg.prior!r}; use 'relative', 'smooth' or 'tv'")
     return jnp.sqrt(args.lam) * d
 
 
@@ -362,19 +369,40 @@ class Problem(NamedTuple):
     censored: Bool[Array, "P 3"]
     h_data: Float[Array, "6 S S 3"]
     map_scale: Float[Array, ""]
+    edge_w: Float[Array, "E 3"] | None = None
 
     @property
     def size(self) -> int:
         return self.op.size
 
+    def edge_weights(self) -> Float[Array, "E 3"]:
+        """Per-edge prior weights (ones for the plain quadratic prior)."""
+        if self.edge_w is None:
+            return jnp.ones((12 * self.size * self.size, 3), jnp.float32)
+        return self.edge_w
+
     def args(self, lam) -> _Args:
         """Solver arguments at prior weight ``lam``: the Jacobi scaling makes the
         Gauss-Newton matrix's diagonal uniform (``z`` is dimensionless, ~1)."""
         lam = jnp.asarray(lam, jnp.float32)
-        h = self.h_data + lam * 4.0 / jnp.square(self.map_scale)
+        ew = self.edge_weights()
+        pairs = edge_pairs(self.size)
+        n = 6 * self.size * self.size
+        # Diagonal of the weighted graph Laplacian: the sum of each texel's edge weights.
+        deg = jax.ops.segment_sum(jnp.concatenate([ew, ew]), jnp.concatenate([pairs[:, 0], pairs[:, 1]]), num_segments=n)
+        h = self.h_data + lam * deg.reshape(self.h_data.shape) / jnp.square(self.map_scale)
         h_mean = jnp.mean(h)
         scale = self.map_scale * jnp.sqrt(h_mean / jnp.maximum(h, 1e-12 * h_mean))
-        return _Args(self.op, self.value, self.sigma, self.censored, scale, lam, 1e-3 * self.map_scale, self.map_scale)
+        return _Args(self.op, self.value, self.sigma, self.censored, scale, lam, 1e-3 * self.map_scale, self.map_scale, ew)
+
+    def with_relative_prior(self, x: Float[Array, "6 S S 3"]) -> "Problem":
+        """The prior made relative to the brightness of a first estimate ``x``:
+        edge ``(i, j)`` weighted by ``w_ij = (s / (s + m_ij))^2``, ``m_ij = (x_i^+ + x_j^+) / 2``,
+        ``s`` the map's radiance scale (module doc, ``"relative"`` prior)."""
+        pairs = edge_pairs(self.size)
+        flat = jnp.maximum(jnp.asarray(x, jnp.float32).reshape(-1, 3), 0.0)
+        m = 0.5 * (flat[pairs[:, 0]] + flat[pairs[:, 1]])
+        return self._replace(edge_w=jnp.square(self.map_scale / (self.map_scale + m)))
 
 
 def make_problem(data: ProbeData, size: int) -> Problem:
@@ -403,6 +431,7 @@ class MapFit(NamedTuple):
     converged: bool
     rule: str = "given"
     gcv: Any = None
+    problem: Any = None  # the Problem solved (with the relative prior's edge weights)
 
 
 def fit_map(
@@ -413,7 +442,7 @@ def fit_map(
     solver: str = "gn",
     loss: str = "huber",
     delta: float = 3.0,
-    prior: str = "smooth",
+    prior: str = "relative",
     positivity: bool = True,
     max_steps: int = 10,
     cg_steps: int = 100,
@@ -432,9 +461,12 @@ def fit_map(
     discrepancy principle ``chi^2 = N`` searched over ``lam_range`` (at most
     ``max_solves`` warm-started solves), ``"gcv"``: generalised cross-validation on the
     problem linearised at a first fit (:mod:`.regularization`), or ``"auto"``: the
-    discrepancy principle, and GCV where it cannot be met (``chi^2 / N > 1.5`` at the
-    smallest weight: model misfit, which the noise level does not describe). The rule
-    used is in ``MapFit.rule``. ``solver``: ``"gn"`` (Gauss-Newton) or
+    discrepancy principle, and where it cannot be met (``chi^2 / N > 1.5`` at the
+    smallest weight: model misfit, which the noise level does not describe) the smallest
+    weight, or ``"misfit"``: the largest weight whose ``chi^2`` stays within one standard
+    deviation of the best fit's
+    (:func:`~envmap_jax.inverse.regularization.misfit_prior_weight`). The rule used is
+    in ``MapFit.rule``, the curve it was read from in ``MapFit.gcv``. ``solver``: ``"gn"`` (Gauss-Newton) or
     ``"lm"`` (Levenberg-Marquardt), both matrix-free (``linear="relcg"``:
     :class:`RelativeCG`, ``"cg"``: lineax's CG, ``"qr"``: dense QR). Raises
     :class:`ConvergenceError`, stating the residual reached, when a solve produces
@@ -466,33 +498,51 @@ def fit_map(
     # piecewise linear and Gauss-Newton converges in a few steps; the prior weight is
     # searched here. Stage 2 starts from it, clamped positive: starting the softplus
     # parameterisation far away instead leaves texels stuck on its flat side.
-    if cfg.loss != "l2" and x0 is None:
+    if (cfg.loss != "l2" or cfg.prior == "relative") and x0 is None:
         # A robust loss's square-rooted residual is nearly flat for residuals far beyond
         # delta, so Gauss-Newton started from a flat map creeps; start it from the
-        # least-squares fit (which is what IRLS does on its first pass).
-        lam0 = prior_weight if not isinstance(prior_weight, str) else min(max(1e-2, lam_range[0]), lam_range[1])
-        x_init, _ = run(float(lam0), x_init, cfg_linear._replace(loss="l2"))
+        # least-squares fit (which is what IRLS does on its first pass). The relative
+        # prior takes its brightness scale from the same first fit.
+        # The brightness scale wants the least-smoothed fit (a smooth prior at 1e-2
+        # already flattens a sun to 1 % of its radiance).
+        if cfg.prior == "relative":
+            lam0 = 10.0 * lam_range[0]
+        else:
+            lam0 = prior_weight if not isinstance(prior_weight, str) else min(max(1e-2, lam_range[0]), lam_range[1])
+        x_init, _ = run(float(lam0), x_init, cfg_linear._replace(loss="l2", prior="smooth"))
+    if cfg.prior == "relative":
+        prob = prob.with_relative_prior(x_init)
     rule = "given"
     gcv = None
     if isinstance(prior_weight, str):
-        if prior_weight not in ("auto", "discrepancy", "gcv"):
-            raise ValueError(f"prior_weight must be a number, 'auto', 'discrepancy' or 'gcv'; got {prior_weight!r}")
-        if prior_weight == "gcv":
+        if prior_weight not in ("auto", "discrepancy", "gcv", "misfit"):
+            raise ValueError(f"prior_weight must be a number, 'auto', 'discrepancy', 'gcv' or 'misfit'; got {prior_weight!r}")
+        if prior_weight in ("gcv", "misfit"):
             x_fit, rec = (x_init, history[-1]) if history else run(min(max(1e-2, lam_range[0]), lam_range[1]), x_init)
         else:
             x_fit, rec = _discrepancy_search(run, x_init, lam_range, max_solves)
             rule = "discrepancy principle chi2 = N"
-        pinned = rec["prior_weight"] <= lam_range[0] * 1.001 and rec["chi2"] > 1.5 * max(rec["num_data"], 1)
-        if prior_weight == "gcv" or (prior_weight == "auto" and pinned and rec["finite"]):
-            # The model cannot reach the noise level at any weight (misfit, not noise):
-            # the discrepancy principle is undefined there; GCV needs no noise level.
-            from .regularization import gcv_prior_weight
-            from .uncertainty import linearize_problem
+        pinned = (prior_weight == "auto" and rec["finite"] and rec["prior_weight"] <= lam_range[0] * 1.001
+                  and rec["chi2"] > 1.5 * max(rec["num_data"], 1))
+        from .regularization import gcv_prior_weight, misfit_prior_weight
+        from .uncertainty import linearize_problem
 
+        if prior_weight == "gcv":
             lam_gcv, gcv = gcv_prior_weight(linearize_problem(prob, np.asarray(x_fit), cfg.loss, cfg.delta), lam_range)
-            rule = ("GCV (discrepancy unreachable: chi2/N = "
-                    f"{rec['chi2'] / max(rec['num_data'], 1):.3g} at the smallest weight)") if prior_weight == "auto" else "GCV"
+            rule = "GCV"
             x_fit, rec = run(lam_gcv, x_fit)
+        elif prior_weight == "misfit":
+            lam_m, curve = misfit_prior_weight(linearize_problem(prob, np.asarray(x_fit), cfg.loss, cfg.delta), lam_range)
+            rule = "discrepancy with the misfit as noise"
+            gcv = curve
+            x_fit, rec = run(lam_m, x_fit)
+        elif pinned:
+            # The model cannot reach the noise level at any weight (misfit, not noise), so
+            # the discrepancy principle is undefined; the data cannot tell the weights
+            # apart and the smallest one trusts them most. (Measured on Mitsuba photos of
+            # rooitou_park: GCV and the misfit rule both chose weights that smeared the sun.)
+            rule = ("smallest weight: chi2 = N unreachable (chi2/N = "
+                    f"{rec['chi2'] / max(rec['num_data'], 1):.3g} at the smallest weight)")
     else:
         x_fit, rec = run(float(prior_weight), x_init)
     if positivity and rec["finite"] and float(jnp.min(x_fit)) < 0.0:
@@ -513,7 +563,7 @@ def fit_map(
     return MapFit(
         cube=CubeMap(x_fit), prior_weight=rec["prior_weight"], chi2=rec["chi2"], num_data=rec["num_data"],
         steps=sum(h["steps"] for h in history), solves=len(history), history=history, converged=rec["converged"],
-        rule=rule, gcv=gcv,
+        rule=rule, gcv=gcv, problem=prob,
     )
 
 
@@ -636,7 +686,7 @@ def fit_probe(
     response="srgb",
     clip_level: float = 0.98,
     rotation=None,
-    prior: str = "smooth",
+    prior: str = "relative",
     prior_weight: float | str = "auto",
     loss: str = "auto",
     solver: str = "gn",
@@ -750,7 +800,7 @@ def fit_probe(
     t_fit = time.perf_counter()
     std, method = (None, None)
     if uncertainty:
-        std, method = posterior_std(prob, fit.cube, fit.prior_weight, loss=loss)
+        std, method = posterior_std(fit.problem, fit.cube, fit.prior_weight, loss=loss)
     t_unc = time.perf_counter()
     model_val = np.asarray(apply_operator(prob.op, fit.cube.faces))
     resid = np.full((work.height * work.width, 3), np.nan, np.float32)
@@ -760,7 +810,7 @@ def fit_probe(
     active = (~cen) | (r_w < 0)
     report["prior_weight"] = {"value": fit.prior_weight, "rule": fit.rule}
     if fit.gcv is not None:
-        report["prior_weight"]["gcv_curve"] = fit.gcv.to_dict()
+        report["prior_weight"]["curve"] = fit.gcv.to_dict() if hasattr(fit.gcv, "to_dict") else fit.gcv
     report["solve"] = {"iterations": fit.steps, "solves": fit.solves, "converged": fit.converged, "history": fit.history}
     report["residual"] = {"chi2_per_datum": float(np.sum(np.where(active, r_w**2, 0)) / max(active.sum(), 1)),
                           "rms_relative": float(np.sqrt(np.mean(np.square((model_val - lin)[~cen]))) / max(float(np.mean(lin[~cen])), 1e-12)) if (~cen).any() else None,

@@ -1,4 +1,4 @@
-"""Choosing the prior weight by generalised cross-validation (GCV).
+"""Choosing the prior weight: generalised cross-validation (GCV), and the misfit rule.
 
 The discrepancy principle (:func:`envmap_jax.inverse.fit.fit_map`, ``chi^2(lam) = N``)
 needs the noise level to be right. When the model cannot reach it at any weight (a sun
@@ -45,7 +45,7 @@ class GCVCurve(NamedTuple):
                 "dof": self.dof.tolist(), "num_data": self.num_data}
 
 
-def _gcv_point(lin: LinearizedProblem, lam: float, probes: np.ndarray | None) -> tuple[float, float]:
+def _gcv_point(lin: LinearizedProblem, lam: float, probes: np.ndarray | None, with_dof: bool = True) -> tuple[float, float]:
     """``(chi^2, dof)`` at one ``lam`` (all channels)."""
     import scipy.sparse.linalg as spla
 
@@ -62,6 +62,8 @@ def _gcv_point(lin: LinearizedProblem, lam: float, probes: np.ndarray | None) ->
         x = lu.solve(np.asarray(lin.rhs[c], np.float64))
         r = lin.ops[c] @ x - lin.values[:, c]
         chi2 += float(np.sum(lin.weights[:, c] * r * r))
+        if not with_dof:
+            continue
         if probes is None:
             dof += float(np.trace(lu.solve(lin.data[c].toarray())))
         else:
@@ -73,7 +75,7 @@ def gcv_curve(lin: LinearizedProblem, lams, *, probes: int = 16, exact_limit: in
     """GCV at each prior weight in ``lams`` (module doc); exact traces when the map has
     at most ``exact_limit`` texels per channel, else ``probes`` Hutchinson probes."""
     lams = np.sort(np.asarray(lams, np.float64).ravel())
-    n = lin.prior.shape[0]
+    n = lin.priors[0].shape[0]
     v = None
     if n > exact_limit:
         v = np.random.default_rng(seed).choice([-1.0, 1.0], size=(n, int(probes)))
@@ -135,6 +137,37 @@ def gcv_prior_weight(
                     np.asarray(dof)[order], curve.num_data)
     best = float(full.lams[int(np.argmin(full.gcv))])
     return best, full
+
+
+def misfit_prior_weight(
+    lin: LinearizedProblem, lam_range: tuple[float, float] = (1e-6, 1e3), *, points: int = 19, slack: float = 1.0
+) -> tuple[float, dict]:
+    """The discrepancy principle with the misfit as the noise: the largest prior weight whose
+    ``chi^2`` exceeds the least-regularised one by at most ``slack`` standard deviations of
+    a ``chi^2_N`` variable, ``chi^2(lam) <= chi^2(lam_min) + slack sqrt(2 N)``.
+
+    For when the model cannot reach the noise level (``chi^2 / N > 1`` at every weight: a
+    sun finer than a texel, a ball that is not ideal). GCV is no help there: with many more
+    rows than texels its curve is flat to 0.5 % over nine decades and its minimum arbitrary
+    (measured on a Mitsuba photo of rooitou_park: it chose lam = 58, which smeared the sun
+    to 46 % of its power). This rule keeps every weight the data cannot tell apart from
+    the best fit, and no more: a sun's few pixels, each many sigma from a smeared sun,
+    stop the weight before it smears. ``chi^2`` at ``points`` log-spaced weights from the
+    linearised problem (sparse LU, no traces), interpolated in ``log lam``.
+    """
+    lams = np.exp(np.linspace(math.log(lam_range[0]), math.log(lam_range[1]), int(points)))
+    chi2 = np.array([_gcv_point(lin, float(v), None, with_dof=False)[0] for v in lams])
+    num = int(np.sum(lin.weights > 0))
+    target = float(chi2[0]) + float(slack) * math.sqrt(2.0 * num)
+    below = np.nonzero(chi2 <= target)[0]
+    k = int(below.max()) if below.size else 0
+    if k >= len(lams) - 1:
+        lam = float(lams[-1])
+    else:
+        # chi^2 grows with lam: interpolate log lam linearly in chi^2 between the bracket.
+        t = (target - chi2[k]) / max(chi2[k + 1] - chi2[k], 1e-30)
+        lam = float(math.exp(math.log(lams[k]) + min(max(t, 0.0), 1.0) * (math.log(lams[k + 1]) - math.log(lams[k]))))
+    return lam, {"prior_weight": lams.tolist(), "chi2": chi2.tolist(), "target_chi2": target, "num_data": num}
 
 
 def _identity(n):

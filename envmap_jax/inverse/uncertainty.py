@@ -26,8 +26,8 @@ from .fit import Problem, _data_residual, _edge_pairs_np
 
 class LinearizedProblem(NamedTuple):
     """The whitened problem linearised at a fitted map, per channel ``c`` (float64, scipy):
-    ``data[c] = A_c^T W_c A_c``, ``rhs[c] = A_c^T W_c y_c``, ``prior = D^T D`` (the seam-aware
-    graph Laplacian), ``weights`` (P, 3) the active rows' ``W`` (0 for satisfied censored
+    ``data[c] = A_c^T W_c A_c``, ``rhs[c] = A_c^T W_c y_c``, ``priors[c] = D^T E_c D`` (the
+    seam-aware graph Laplacian with the problem's edge weights ``E_c``), ``weights`` (P, 3) the active rows' ``W`` (0 for satisfied censored
     rows; IRLS-reduced for robust-loss outliers), ``ops[c] = A_c``, ``lam_unit`` the factor
     turning ``lam`` into the Laplacian's weight (``1 / s_x^2``)."""
 
@@ -36,12 +36,12 @@ class LinearizedProblem(NamedTuple):
     values: np.ndarray
     data: list
     rhs: list
-    prior: object
+    priors: list
     lam_unit: float
 
     def hessian(self, c: int, lam: float):
         """``H_c = A_c^T W_c A_c + lam / s_x^2 D^T D`` (CSC)."""
-        return (self.data[c] + lam * self.lam_unit * self.prior).tocsc()
+        return (self.data[c] + lam * self.lam_unit * self.priors[c]).tocsc()
 
 
 def linearize_problem(problem: Problem, x: np.ndarray, loss: str = "l2", delta: float = 3.0) -> LinearizedProblem:
@@ -70,13 +70,15 @@ def linearize_problem(problem: Problem, x: np.ndarray, loss: str = "l2", delta: 
         (np.concatenate([np.ones(e), -np.ones(e)]), (np.tile(np.arange(e), 2), np.concatenate([pairs[:, 0], pairs[:, 1]]))),
         shape=(e, n),
     )
-    ops, data, rhs = [], [], []
+    ew = np.asarray(problem.edge_weights(), np.float64)
+    ops, data, rhs, priors = [], [], [], []
     for c in range(3):
         a = sp.csr_matrix((vals[:, c], (rows, cols)), shape=(problem.op.num_pixels, n))
         ops.append(a)
         data.append((a.T @ sp.diags(w[:, c]) @ a).tocsc())
         rhs.append(a.T @ (w[:, c] * y[:, c]))
-    return LinearizedProblem(ops, w, y, data, rhs, (d.T @ d).tocsc(), 1.0 / float(problem.map_scale) ** 2)
+        priors.append((d.T @ sp.diags(ew[:, c]) @ d).tocsc())
+    return LinearizedProblem(ops, w, y, data, rhs, priors, 1.0 / float(problem.map_scale) ** 2)
 
 
 def posterior_std(
