@@ -110,7 +110,10 @@ def test_fit_mitsuba_photo_keeps_the_sun_small():
     # (psnr_min, diffuse si-RMSE max, diffuse angle max, power ratio range)
     # measured (bench, 64 spp): rooitou PSNR 35.1, si 0.018, angle 0.99 deg, power 1.17;
     # st_fagans PSNR 28.1, si 0.041, angle 0.92 deg, power 0.76 (lamps' energy partly lost)
-    ("rooitou_park", (33.0, 0.04, 1.3, (0.85, 1.35))),
+    # Relative prior (session 2 default), 32 spp: rooitou PSNR 35.1, si 0.025, angle 1.35 deg,
+    # power 1.29 (slightly worse at this size, where the plain prior's weight was pinned at
+    # 1e-6; at 512^2 the plain prior's discrepancy weight smeared the sun: 16.2 deg, relative 1.07).
+    ("rooitou_park", (33.0, 0.04, 1.6, (0.85, 1.4))),
     ("st_fagans_interior", (26.0, 0.06, 1.3, (0.65, 1.1))),
 ])
 def test_fit_mitsuba_photo_256(name, bounds):
