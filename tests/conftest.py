@@ -9,6 +9,13 @@ import pytest
 
 # Tests run on small sizes; keep XLA from grabbing every core for one test process.
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+# scipy's OpenBLAS (loaded after this file): with -n 2 on 2 cores its threads wait on each
+# other; a 1536^2 Cholesky took 2.5 s instead of 0.09 s (measured under the test load).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+# Compiled XLA programs shared by the test workers, the notebooks they execute and later
+# runs (keyed by the program, jax version and flags; .jax_cache/ is ignored by git).
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".jax_cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 

@@ -191,7 +191,55 @@ def test_fit_command_rejects_bad_options(tmp_path):
 
     write_image(tmp_path / "p.png", np.full((32, 32, 3), 0.3, np.float32))
     for opts, msg in [(["--prior-weight", "lots"], "prior-weight"), (["--prior-weight", "-1"], "prior-weight"),
-                      (["--model-error", "-0.1"], "model-error"), (["--loss", "l7"], "loss")]:
+                      (["--model-error", "-0.1"], "model-error"), (["--loss", "l7"], "loss"),
+                      (["--roughness", "2"], "roughness"), (["--roughness", "shiny"], "roughness"),
+                      (["--model", "sh", "--sh-order", "11"], "sh-order"), (["--lights", "2"], "--model sh"),
+                      (["--model", "voxels"], "model")]:
         r = run("fit", tmp_path / "p.png", "--out", tmp_path / "o.exr", *opts, cwd=tmp_path)
         assert r.returncode == 2 and msg in r.stderr, (opts, r.stderr)
         assert not (tmp_path / "o.exr").exists()
+
+
+def test_fit_command_with_two_views(tmp_path):
+    """``fit A B --views --rotations F``: two HDR photos of one ball 90 degrees apart (the
+    analytic procedural sky, the second at 0.6 the exposure), the second's rotation
+    given in the file: the exposure is estimated, one residual image per view, and the
+    report gives both. (The rotation search itself: tests/test_multiview.py.)"""
+    from envmap_jax.inverse.evaluate import analytic_probe_photo
+    from envmap_jax.inverse.multiview import rotation_angle_deg
+    from envmap_jax.io import write_image
+    from envmap_jax.maps.procedural import DiscLight, ProceduralSky, default_sky
+    from envmap_jax.maps.sphere import rotation_matrix
+
+    base = default_sky()
+    turn = np.asarray(rotation_matrix(135.0, 0.0, 0.0), np.float64)  # both views see the three lamps
+    sky = ProceduralSky(base.zenith, base.horizon, base.ground,
+                        tuple(DiscLight(turn.T @ np.asarray(l.direction), l.angular_radius_deg, l.radiance) for l in base.lights))
+    r_true = np.asarray(rotation_matrix(90.0, 6.0, -4.0), np.float64)
+    paths = []
+    for i, (rot, expo) in enumerate([(None, 1.0), (r_true, 0.6)]):
+        photo, view = analytic_probe_photo(sky, 96, 20.0, rotation=rot, exposure=expo, seed=i)
+        paths.append(tmp_path / f"view{i}.exr")
+        write_image(paths[-1], np.asarray(photo.linear))
+    c = view.circle
+    sph = f"{c.cx},{c.cy},{c.r}"
+    out = tmp_path / "env.exr"
+    (tmp_path / "rot.json").write_text(json.dumps([None, r_true.tolist()]))
+    r = run("fit", *paths, "--views", "--out", out, "--fov", 20, "--size", 8, "--sphere", f"{sph};{sph}",
+            "--rotations", tmp_path / "rot.json", "--report", tmp_path / "rep.json", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "rep.json").read_text())
+    print("exposure", rep["exposures"], rep["time_s"], rep["residual"])
+    assert rotation_angle_deg(np.asarray(rep["rotations"][1]), r_true) < 1e-6  # given, kept
+    assert rep["views_fit"]["per_view"][1]["rotation_source"] == "given"
+    assert abs(rep["exposures"]["scale"][1] / 0.6 - 1) < 0.01  # measured 0.07 %
+    assert read_envmap(out).size == 8
+    assert (tmp_path / "env.residual.view0.exr").exists() and (tmp_path / "env.residual.view1.exr").exists()
+    # one sphere for two views, a rotations file without --views: one clear line each
+    r = run("fit", *paths, "--views", "--out", tmp_path / "o.exr", "--fov", 20, "--sphere", sph, cwd=tmp_path)
+    assert r.returncode == 2 and "--sphere" in r.stderr and not (tmp_path / "o.exr").exists()
+    r = run("fit", paths[0], "--out", tmp_path / "o.exr", "--rotations", tmp_path / "rot.json", cwd=tmp_path)
+    assert r.returncode == 2 and "--views" in r.stderr
+    (tmp_path / "bad.json").write_text("[null]")
+    r = run("fit", *paths, "--views", "--out", tmp_path / "o.exr", "--rotations", tmp_path / "bad.json", cwd=tmp_path)
+    assert r.returncode == 2 and "2 entries" in r.stderr and not (tmp_path / "o.exr").exists()

@@ -145,3 +145,85 @@ def test_fit_probe_bad_input():
     ph3 = Photo(a, a * 0 + 0.01, np.ones(a.shape, bool), None, False, "c")
     with pytest.raises(PhotoError, match="clipped"):
         F.fit_probe(ph3, sphere=(20, 20, 15))
+
+
+# --------------------------------------------------------------------------------------
+# fit_probe's models: rough balls, SH + lights, several views
+
+
+def _analytic_photo(sky, w, fov, **kw):
+    from envmap_jax.inverse.evaluate import analytic_probe_photo
+
+    return analytic_probe_photo(sky, w, fov, **kw)
+
+
+def test_fit_probe_sh_and_lights_finds_the_sun():
+    """``model="sh"``: a smooth sky (SH order 2) and a sun of 2 degrees radius, 1000 times
+    the sky (the photo point-samples the analytic sky, 16 samples per pixel, so a sun
+    much smaller than a pixel would be hit or missed by chance); one light. It sits on
+    the sun and holds its power."""
+    from envmap_jax.maps.procedural import DiscLight, ProceduralSky
+
+    radius_deg = 2.0
+    sun = DiscLight(np.array([0.41, 0.57, 0.71]) / np.linalg.norm([0.41, 0.57, 0.71]), radius_deg,
+                    np.array([1000.0, 950.0, 850.0]))
+    sky = ProceduralSky(np.array([0.3, 0.5, 1.0]), np.array([1.0, 1.05, 1.1]), np.array([0.9, 0.95, 1.0]), (sun,))
+    photo, view = _analytic_photo(sky, 64, 20.0)
+    res = F.fit_probe(photo, sphere=tuple(view.circle), fov=20.0, model="sh", sh_order=2, num_lights=1)
+    rep = res.report
+    chosen = rep["model"]["parametric"]["chosen"]
+    assert rep["model"]["map"] == "sh" and res.uncertainty is None and chosen["sh_order"] == 2
+    assert chosen["num_lights"] == 1 and rep["model"]["parametric"]["rule"] == "given"
+    best = max(chosen["lights"], key=lambda l: sum(l["power"]))
+    ang = np.degrees(np.arccos(np.clip(np.dot(best["direction"], sun.direction), -1, 1)))
+    true_power = np.asarray(sun.radiance) * 2 * np.pi * (1 - np.cos(np.radians(radius_deg)))
+    ratio = np.asarray(best["power"]) / true_power
+    print("sun: angle", ang, "power ratio", ratio, "lights", chosen["num_lights"], "chi2/N", rep["residual"]["chi2_per_datum"])
+    assert ang < 1.5  # measured 0.88 degrees (a Gaussian lobe fitted to a disc)
+    assert np.all(np.abs(ratio - 1) < 0.1)  # measured 0.944
+    assert res.map.size == rep["model"]["face_size"] >= 8 and np.isfinite(np.asarray(res.map.faces)).all()
+    with pytest.raises(Exception, match="smooth balls"):
+        F.fit_probe(photo, sphere=tuple(view.circle), fov=20.0, model="sh", ball="chrome:0.3")
+    with pytest.raises(ValueError, match="sh_order"):
+        F.fit_probe(photo, sphere=tuple(view.circle), fov=20.0, model="sh", sh_order=12)
+
+
+def test_fit_probe_rough_ball_chooses_face_and_working_size():
+    """A rough ball given as ``chrome:0.3``: the face comes from the lobe's bandwidth (8 for
+    r = 0.3, however many pixels) and the photo is reduced to the pixels that face needs
+    (each costs lobe samples x 4 operator entries). The photo: a face-64 cube of the
+    procedural sky seen through 256 lobe samples per pixel (a finer map and 2-4x the
+    lobe samples the fit uses; the rough-ball model against Mitsuba is in test_glossy),
+    the default sky without its sun (a 0.27-degree sun's highlight is as small as the
+    lobe, and it is what a face-8 map cannot hold: chi^2 / N 11.9 with it)."""
+    from envmap_jax.inverse import evaluate as E
+    from envmap_jax.inverse.glossy import glossy_face_size
+    from envmap_jax.inverse.photo import photo_from_array
+
+    w, fov = 192, 20.0
+    circle = SphereCircle(*E.probe_circle(w, w, fov, E.probe_camera_distance(fov, 0.85)))
+    view = ProbeView(w, w, circle, fov)
+    smp = ball_samples(view, parse_ball("chrome:0.3"), spp=2, lobe_samples=64)
+    from envmap_jax.maps.procedural import default_sky
+
+    sky = default_sky(sun_radiance=0.0)
+    y = np.asarray(render_samples(procedural_sky(64, sky=sky), smp), np.float64)
+    img = np.full((w * w, 3), 0.05)
+    img[np.asarray(smp.pixel)] = y
+    sigma = 0.003 * float(np.median(y))
+    img = img.reshape(w, w, 3) + sigma * np.random.default_rng(0).standard_normal((w, w, 3))
+    photo = photo_from_array(img.astype(np.float32), hdr=True, noise=sigma)
+    res = F.fit_probe(photo, sphere=tuple(circle), fov=fov, ball="chrome:0.3", uncertainty=False)
+    m = res.report["model"]
+    print(m, res.report["residual"])
+    assert m["face_size"] == glossy_face_size(0.3) == 8 and "GGX lobe" in m["size_rule"]
+    assert m["working_downsample"] >= 2 and m["ball_roughness"] == pytest.approx(0.3)
+    assert m["lobe_samples_per_pixel"] >= 64
+    assert res.report["ball_roughness"]["source"] == "ball"
+    assert res.report["residual"]["chi2_per_datum"] < 2.5  # measured 1.71
+    truth = np.asarray(procedural_sky(8, sky=sky).faces, np.float64)
+    front = np.asarray(texel_directions(8))[..., 2] > 0.3  # the hemisphere the ball shows well
+    est = np.asarray(res.map.faces, np.float64)
+    rel = np.median(np.abs(est - truth)[front] / truth[front])
+    print("median relative error, front texels", rel)
+    assert rel < 0.12  # measured 0.075 (face 8: each texel averages 11 degrees of the lamps' edges)

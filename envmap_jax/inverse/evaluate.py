@@ -130,6 +130,37 @@ def probe_circle(width: int, height: int, fov_deg: float, distance: float) -> tu
     return width / 2.0, height / 2.0, r
 
 
+def analytic_probe_photo(sky, size: int, fov_deg: float = 20.0, *, ball="chrome", rotation=None, fill: float = 0.85,
+                         exposure: float = 1.0, noise: float = 0.003, seed: int = 0, background: float = 0.05,
+                         supersample: int = 4):
+    """An HDR photo of a smooth ball under the ANALYTIC procedural ``sky``
+    (:func:`~envmap_jax.maps.procedural.sky_radiance` in float64 at ``supersample^2``
+    sub-pixel mirror directions ``R d``, the ball's Fresnel; no cube map in between, so a
+    fit of it commits no inverse crime), times ``exposure``, plus Gaussian noise of
+    ``noise`` times the median ball pixel. Perspective camera (``fov_deg``), ball outline
+    ``fill`` of the half height (:func:`probe_circle`); ``rotation`` the camera-to-map
+    rotation. Returns the :class:`~.photo.Photo` and its :class:`~.model.ProbeView` (at
+    identity rotation: what a fit is told)."""
+    from ..maps.procedural import sky_radiance
+    from .model import ProbeView, SphereCircle, parse_ball, sample_geometry
+    from .photo import photo_from_array
+
+    circle = SphereCircle(*probe_circle(size, size, fov_deg, probe_camera_distance(fov_deg, fill)))
+    view = ProbeView(size, size, circle, fov_deg)
+    k = int(supersample)
+    o = (np.arange(k) + 0.5) / k
+    ox, oy = np.meshgrid(o, o)
+    jj, ii = np.meshgrid(np.arange(size), np.arange(size))
+    geo = sample_geometry(ProbeView(size, size, circle, fov_deg, None, rotation),
+                          jj[..., None] + ox.ravel(), ii[..., None] + oy.ravel())
+    b = parse_ball(ball)
+    rad = sky_radiance(sky, np.asarray(geo.dirs, np.float64)) * np.asarray(b.reflectance(geo.cos), np.float64)
+    img = np.where(np.asarray(geo.hit)[..., None], rad, background).mean(axis=2) * exposure
+    sigma = noise * float(np.median(img))
+    img = img + sigma * np.random.default_rng(seed).standard_normal(img.shape)
+    return photo_from_array(img.astype(np.float32), hdr=True, noise=sigma, source=f"analytic sky {seed}"), view
+
+
 # --------------------------------------------------------------------------------------
 # Three-sphere protocol
 

@@ -617,7 +617,7 @@ class FitResult(NamedTuple):
 
     map: CubeMap
     uncertainty: CubeMap | None
-    residual: np.ndarray
+    residual: np.ndarray | list
     report: dict
 
 
@@ -674,6 +674,123 @@ def concat_data(parts: list[ProbeData]) -> ProbeData:
                      *(jnp.concatenate([getattr(p, f) for p in parts]) for f in ("value", "sigma", "censored")))
 
 
+def _locate(photo, sphere, fov, orthographic, rotation, max_radius: int, index: int | None = None):
+    """The ball in ``photo``: detected or given, the camera (field of view given, from
+    EXIF, or orthographic) and the working photo, box-reduced so the ball's radius is at
+    most ``max_radius`` pixels. Returns (working photo, ProbeView, report entries, factor,
+    detection or None)."""
+    from .detect import detect_sphere
+    from .model import ProbeView, SphereCircle
+    from .photo import downsample_photo
+
+    where = "" if index is None else f" (view {index}, {photo.source})"
+    detection = None
+    if isinstance(sphere, str):
+        if sphere != "auto":
+            raise ValueError(f"sphere must be 'auto' or (cx, cy, r); got {sphere!r}")
+        detection = detect_sphere(np.asarray(photo.linear), linear=True)
+        circle = detection.circle
+        sph = {"source": "detected", **detection.to_dict()}
+    else:
+        vals = tuple(float(v) for v in sphere)
+        if len(vals) != 3 or not all(math.isfinite(v) for v in vals) or vals[2] <= 0:
+            raise ValueError(f"sphere must be (cx, cy, r) with r > 0{where}; got {sphere!r}")
+        circle = SphereCircle(*vals)
+        sph = {"source": "given", "cx": circle.cx, "cy": circle.cy, "r": circle.r}
+    fov_source = "given"
+    if fov is None and not orthographic and photo.fov_deg is not None:
+        fov, fov_source = float(photo.fov_deg), "EXIF"
+    if orthographic is None:
+        orthographic = fov is None
+    if not orthographic and fov is None:
+        raise ValueError(f"a perspective fit needs the field of view (fov){where}; the photo's EXIF does not give it")
+    factor = max(1, int(math.ceil(circle.r / max_radius)))
+    work = downsample_photo(photo, factor)
+    sc = 1.0 / factor
+    wcircle = SphereCircle(float(circle.cx) * sc, float(circle.cy) * sc, float(circle.r) * sc)
+    rim = None if detection is None else np.asarray(detection.rim, np.float64) * sc
+    view = ProbeView(int(work.width), int(work.height), wcircle, None if orthographic else float(fov), rim,
+                     None if rotation is None else np.asarray(rotation, np.float64))
+    camera = "orthographic" if orthographic else f"perspective fov {float(fov):.4g} deg ({fov_source})"
+    return work, view, {"sphere": sph, "camera": camera}, factor, detection
+
+
+def _glossy_radius(roughness: float, pixels_per_texel: float, max_radius: int) -> int:
+    """Ball radius (pixels) a rough ball's photo is reduced to: twice what gives
+    ``pixels_per_texel`` pixels per texel of the face its lobe supports
+    (:func:`~.glossy.glossy_face_size`; the ball covers ``pi r^2`` pixels, the map
+    ``6 S^2`` texels). Finer pixels add no detail the lobe passes, and each costs
+    ``lobe samples x 4`` operator entries."""
+    from .glossy import glossy_face_size
+
+    face = glossy_face_size(roughness)
+    need = math.sqrt(6.0 * face * face * pixels_per_texel / math.pi)
+    return int(min(max_radius, max(16, math.ceil(2.0 * need))))
+
+
+def _resolve_roughness(ball_obj, roughness, work, view, report):
+    """The ball with its roughness: as given in the ball string, given here, or fitted
+    (``"fit"``: :func:`~.glossy.fit_roughness`, its curve in the report)."""
+    from ..errors import MaterialError
+
+    if roughness is None:
+        report["ball_roughness"] = {"value": ball_obj.roughness, "source": "ball"}
+        return ball_obj
+    if isinstance(roughness, str):
+        if roughness != "fit":
+            raise MaterialError(f"roughness must be a number in [0, 1] or 'fit'; got {roughness!r}")
+        from .glossy import fit_roughness
+
+        rf = fit_roughness(work, view, ball_obj)
+        report["ball_roughness"] = {
+            "value": rf.roughness, "source": "fitted (roughest ball with chi2/N <= the noise level)",
+            "level": rf.level, "face_size": rf.face_size, "curve": rf.curve.tolist(), "time_s": rf.time_s}
+        return ball_obj.with_roughness(rf.roughness)
+    r = float(roughness)
+    if not (0.0 <= r <= 1.0):
+        raise MaterialError(f"roughness must lie in [0, 1] (perceptual, alpha = r^2); got {roughness}")
+    report["ball_roughness"] = {"value": r, "source": "given"}
+    return ball_obj.with_roughness(r)
+
+
+def _face_for(ball_obj, view, size, spp, margin, pixels_per_texel, num_pixels=None):
+    """Face size (given, or the largest the pixels and the ball's lobe support) and its rule."""
+    from .glossy import glossy_face_size
+    from .model import ball_samples, choose_cube_size
+
+    if num_pixels is None:
+        num_pixels = ball_samples(view, ball_obj.with_roughness(0.0), spp=spp, margin=margin).num_pixels
+    rule = f"largest power of two with >= {pixels_per_texel:g} ball pixels per texel"
+    auto = choose_cube_size(num_pixels, pixels_per_texel)
+    if ball_obj.roughness > 0:
+        auto = glossy_face_size(ball_obj.roughness, num_pixels, pixels_per_texel=pixels_per_texel)
+        rule += f", and at most what a GGX lobe of roughness {ball_obj.roughness:.3g} passes (S <= 0.80 / alpha)"
+    return (auto if size == "auto" else int(size)), auto, rule
+
+
+def _fit_parametric_model(data, sh_order, num_lights, loss, report):
+    """SH (+ spherical-Gaussian lights) fitted to ``data``: given, or chosen by BIC."""
+    from .parametric import describe, fit_parametric, select_parametric
+
+    for name, v, top in (("sh_order", sh_order, 8), ("num_lights", num_lights, 8)):
+        if not (v == "auto" or (isinstance(v, (int, np.integer)) and 0 <= int(v) <= top)):
+            raise ValueError(f"{name} must be 'auto' or an integer in [0, {top}]; got {v!r}")
+    if sh_order == "auto" or num_lights == "auto":
+        # Orders above 4 rarely pay under BIC on a ball photo, and each order's chain of
+        # light additions costs seconds (measured: 4-9 s per candidate, 128^2 photo).
+        orders = range(0, 5) if sh_order == "auto" else [int(sh_order)]
+        max_lights = 4 if num_lights == "auto" else int(num_lights)
+        sel = select_parametric(data, orders=orders, max_lights=max_lights, loss=loss)
+        report["model"]["parametric"] = {"rule": "BIC over SH orders "
+                                         f"{list(orders)} x 0..{max_lights} lights (overdispersion-corrected)",
+                                         **sel.report()}
+        return sel.model
+    pf = fit_parametric(data, int(sh_order), int(num_lights), loss=loss)
+    report["model"]["parametric"] = {"rule": "given", "chosen": describe(pf.env), "chi2": pf.chi2,
+                                     "steps": pf.steps, "converged": pf.converged}
+    return pf
+
+
 def fit_probe(
     photos,
     *,
@@ -682,6 +799,13 @@ def fit_probe(
     fov: float | None = None,
     orthographic: bool | None = None,
     ball="chrome",
+    roughness: float | str | None = None,
+    model: str = "cube",
+    sh_order: int | str = "auto",
+    num_lights: int | str = "auto",
+    views: bool = False,
+    rotations=None,
+    exposures=None,
     exposure_times=None,
     response="srgb",
     clip_level: float = 0.98,
@@ -698,47 +822,82 @@ def fit_probe(
     uncertainty: bool = True,
     progress: bool = False,
 ) -> FitResult:
-    """An HDR environment map from one photo (or one exposure-bracketed set) of a shiny ball.
+    """An HDR environment map from photos of a shiny ball.
 
-    ``photos``: a path / :class:`~envmap_jax.inverse.photo.Photo`, or a list of them
-    (several are merged as brackets of one view: same size, known exposure times).
+    ``photos``: a path / :class:`~envmap_jax.inverse.photo.Photo`, or a list of them:
+    exposure brackets of one view (merged; same size, known exposure times), or with
+    ``views=True`` separate views of the ball (:func:`~.multiview.fit_views`: each its own
+    size, outline and camera; their rotations relative to view 0 and exposure scales
+    estimated unless ``rotations`` / ``exposures`` give them, one entry or None per view;
+    the map is in view 0's camera frame).
+
     ``sphere``: ``"auto"`` (:func:`~envmap_jax.inverse.detect.detect_sphere`) or
-    ``(cx, cy, r)`` in pixels. ``fov``: vertical field of view in degrees (perspective);
-    when not given, the photo's EXIF 35 mm-equivalent focal length gives it
+    ``(cx, cy, r)`` in pixels (with ``views``: a list, one per view, or ``"auto"``).
+    ``fov``: vertical field of view in degrees (perspective); when not given, the photo's
+    EXIF 35 mm-equivalent focal length gives it
     (:func:`~envmap_jax.inverse.photo.fov_from_exif`), and without that (or with
-    ``orthographic=True``) the camera is taken as far away. ``ball``:
-    ``"chrome"`` (default, Mitsuba's Cr Fresnel), ``"mirror"``, another conductor preset,
-    ``NAME*SCALE`` for a tint, or a :class:`~envmap_jax.inverse.model.Ball`. ``size``: cube
-    face size or ``"auto"`` (``pixels_per_texel`` ball pixels per texel, power of two).
-    The photo is box-reduced so the ball radius is at most ``max_radius`` pixels.
-    ``model_error``: error relative to the local maximum added in quadrature to the noise
-    (:func:`probe_data`; default 0.02: a cube of finite resolution misplaces detail finer
-    than a texel, and real balls are not ideal spheres). ``loss``: ``"l2"``, ``"huber"``,
-    ``"cauchy"`` or ``"auto"``: l2 for one view (nothing in it contradicts itself, and a
-    robust loss would treat a sun finer than a texel as an outlier and drop its energy:
-    measured power ratio 0.3 against 1.25 with l2 on rooitou_park), Huber for several
-    views (where the photographer and the stand, seen in different directions in each
-    view, are the outliers). ``prior_weight``: see :func:`fit_map`. ``rotation``: (3, 3) camera-to-map rotation.
+    ``orthographic=True``) the camera is taken as far away. ``ball``: ``"chrome"``
+    (default, Mitsuba's Cr Fresnel), ``"mirror"``, another conductor preset, ``NAME*SCALE``
+    for a tint, a rough ball (``"chrome:0.3"``, ``"ggx:0.2"``: the GGX forward model of
+    :mod:`.glossy`) or a :class:`~envmap_jax.inverse.model.Ball`. ``roughness``: overrides
+    the ball's (a number) or ``"fit"``: the roughest ball that fits the photo to its noise
+    (:func:`~.glossy.fit_roughness`; for r ~ 0.25-0.45).
 
-    Raises :class:`PhotoError`, :class:`~envmap_jax.errors.SphereNotFoundError` or
-    :class:`ConvergenceError` (never returns a silently wrong map).
+    ``model``: ``"cube"`` (texels; ``size`` a face or ``"auto"``: ``pixels_per_texel`` ball
+    pixels per texel, a power of two, and for a rough ball at most what its lobe passes,
+    :func:`~.glossy.glossy_face_size`) or ``"sh"``: SH of order ``sh_order`` plus
+    ``num_lights`` spherical-Gaussian lights (:mod:`.parametric`; ``"auto"``: chosen by
+    BIC, orders 0-4 and at most 4 lights, or at most ``num_lights`` when the order is
+    ``"auto"`` and the count given), exported to a cube of face ``size`` (``"auto"``: what
+    its sharpest part needs, :func:`~.parametric.cube_size_for`); smooth balls only, and
+    no per-texel uncertainty (``uncertainty`` is None).
+
+    The photo is box-reduced so the ball radius is at most ``max_radius`` pixels (a rough
+    ball: twice what its face needs, :func:`_glossy_radius`). ``model_error``: error
+    relative to the local maximum added in quadrature to the noise (:func:`probe_data`;
+    default 0.02: a cube of finite resolution misplaces detail finer than a texel, and
+    real balls are not ideal spheres). ``loss``: ``"l2"``, ``"huber"``, ``"cauchy"`` or
+    ``"auto"``: l2 for one view (nothing in it contradicts itself, and a robust loss
+    would treat a sun finer than a texel as an outlier and drop its energy: measured power
+    ratio 0.3 against 1.25 with l2 on rooitou_park), Huber for several views (where the
+    photographer and the stand, seen in different directions in each view, are the
+    outliers). ``prior_weight``: see :func:`fit_map`. ``rotation``: (3, 3) camera-to-map
+    rotation of a single view.
+
+    Raises :class:`PhotoError`, :class:`~envmap_jax.errors.SphereNotFoundError`,
+    :class:`~envmap_jax.errors.MaterialError` or :class:`ConvergenceError` (never returns
+    a silently wrong map).
     """
-    import jax.numpy as jnp
-
-    from .detect import detect_sphere
-    from .model import ProbeView, SphereCircle, ball_samples, choose_cube_size, parse_ball
-    from .photo import downsample_photo, merge_brackets
+    from ..errors import MaterialError
+    from .model import ball_samples, parse_ball
+    from .photo import merge_brackets
     from .uncertainty import posterior_std
 
     t_start = time.perf_counter()
+    if model not in ("cube", "sh"):
+        raise ValueError(f"model must be 'cube' or 'sh'; got {model!r}")
+    if loss not in ("auto", "l2", "huber", "cauchy"):
+        raise ValueError(f"loss must be auto, l2, huber or cauchy; got {loss!r}")
+    if not (model_error >= 0 and math.isfinite(model_error)):
+        raise ValueError(f"model_error must be a number >= 0; got {model_error}")
     plist = list(photos) if isinstance(photos, (list, tuple)) else [photos]
     if not plist:
         raise PhotoError("no photo given")
     loaded = [_as_photo(p, response, clip_level) for p in plist]
+    ball_obj = parse_ball(ball)
+    if views:
+        return _fit_views_probe(loaded, ball_obj, t_start, size=size, sphere=sphere, fov=fov,
+                                orthographic=orthographic, roughness=roughness, model=model, rotations=rotations,
+                                exposures=exposures, prior_weight=prior_weight, loss=loss, spp=spp, margin=margin,
+                                max_radius=max_radius, pixels_per_texel=pixels_per_texel, model_error=model_error,
+                                uncertainty=uncertainty)
+    if rotations is not None or exposures is not None:
+        raise ValueError("rotations and exposures describe separate views: pass views=True (brackets share one view)")
     if len({ph.linear.shape for ph in loaded}) > 1:
         raise PhotoError(
-            "photos of different sizes cannot be solved together: "
+            "photos of different sizes cannot be merged as brackets of one view: "
             + ", ".join(f"{ph.source} is {ph.width}x{ph.height}" for ph in loaded)
+            + " (separate views of the ball: views=True, or --views)"
         )
     photo = loaded[0] if len(loaded) == 1 else merge_brackets(loaded, exposure_times)
     if bool(np.all(np.asarray(photo.clipped))):
@@ -746,48 +905,34 @@ def fit_probe(
 
     report: dict[str, Any] = {"photos": [ph.source for ph in loaded], "merged_brackets": len(loaded) > 1,
                               "photo_size": [photo.width, photo.height]}
-    detection = None
-    if isinstance(sphere, str):
-        if sphere != "auto":
-            raise ValueError(f"sphere must be 'auto' or (cx, cy, r); got {sphere!r}")
-        detection = detect_sphere(np.asarray(photo.linear), linear=True)
-        circle = detection.circle
-        report["sphere"] = {"source": "detected", **detection.to_dict()}
-    else:
-        circle = SphereCircle(*(float(v) for v in sphere))
-        report["sphere"] = {"source": "given", "cx": circle.cx, "cy": circle.cy, "r": circle.r}
-    fov_source = "given"
-    if fov is None and not orthographic and photo.fov_deg is not None:
-        fov, fov_source = float(photo.fov_deg), "EXIF"
-    if orthographic is None:
-        orthographic = fov is None
-    if not orthographic and fov is None:
-        raise ValueError("a perspective fit needs the field of view (fov); the photo's EXIF does not give it")
-
-    factor = max(1, int(math.ceil(circle.r / max_radius)))
-    work = downsample_photo(photo, factor)
-    sc = 1.0 / factor
-    wcircle = SphereCircle(float(circle.cx) * sc, float(circle.cy) * sc, float(circle.r) * sc)
-    rim = None if detection is None else np.asarray(detection.rim, np.float64) * sc
-    view = ProbeView(int(work.width), int(work.height), wcircle, None if orthographic else float(fov), rim,
-                     None if rotation is None else np.asarray(rotation, np.float64))
-    ball_obj = parse_ball(ball)
+    # A rough ball given in the ball string limits the working resolution before anything
+    # is sampled; a fitted roughness is found at the mirror-ball resolution, then applied.
+    radius = max_radius if ball_obj.roughness == 0 or roughness is not None else _glossy_radius(
+        ball_obj.roughness, pixels_per_texel, max_radius)
+    work, view, located, factor, detection = _locate(photo, sphere, fov, orthographic, rotation, radius)
+    report["sphere"] = located["sphere"]
     if margin is None:
         margin = 1.0 if detection is not None else 0.5
-    samples = ball_samples(view, ball_obj, spp=spp, margin=margin)
-    size_auto = choose_cube_size(samples.num_pixels, pixels_per_texel)
-    face = size_auto if size == "auto" else int(size)
-    window = texel_window(wcircle.r, face)
+    ball_obj = _resolve_roughness(ball_obj, roughness, work, view, report)
+    if model == "sh" and ball_obj.roughness > 0:
+        raise MaterialError("model='sh' is for smooth balls (its lights are averaged over a mirror pixel's footprint); "
+                            f"ball {ball_obj.name!r} has roughness {ball_obj.roughness:g}: use model='cube'")
+    face, size_auto, size_rule = _face_for(ball_obj, view, size if model == "cube" else "auto", spp, margin,
+                                           pixels_per_texel)
+    samples = ball_samples(view, ball_obj, spp=spp, margin=margin, face_size=face)
+    window = texel_window(view.circle.r, face)
     data = probe_data(work, samples, model_error=model_error, window=window)
     lin, sig, cen = (np.asarray(a) for a in (data.value, data.sigma, data.censored))
     pix = np.asarray(samples.pixel)
     report["model"] = {
-        "camera": "orthographic" if orthographic else f"perspective fov {float(fov):.4g} deg ({fov_source})", "ball": ball_obj.name,
-        "ball_kind": ball_obj.kind, "tint": [float(v) for v in np.asarray(ball_obj.tint)], "map": "cube",
-        "face_size": face, "face_size_auto": size_auto, "size_rule": f"largest power of two with >= {pixels_per_texel:g} ball pixels per texel",
-        "working_downsample": factor, "ball_pixels": samples.num_pixels, "samples_per_pixel": spp * spp,
+        "camera": located["camera"], "ball": ball_obj.name, "ball_kind": ball_obj.kind,
+        "ball_roughness": ball_obj.roughness, "tint": [float(v) for v in np.asarray(ball_obj.tint)], "map": model,
+        "face_size": face, "face_size_auto": size_auto, "size_rule": size_rule,
+        "working_downsample": factor, "ball_pixels": samples.num_pixels, "samples_per_pixel": int(samples.dirs.shape[1]),
         "clipped_fraction": float(cen.mean()), "loss": loss, "prior": prior, "solver": solver,
     }
+    if ball_obj.roughness > 0:
+        report["model"]["lobe_samples_per_pixel"] = int(samples.dirs.shape[1])
     report["noise_estimate"] = {"median_sigma": float(np.median(sig)), "relative": float(np.median(sig) / max(float(np.median(lin)), 1e-12)),
                                 "model_error": model_error,
                                 "model_error_rule": f"relative to the local maximum over {window}x{window} pixels (3 texels)"}
@@ -795,29 +940,139 @@ def fit_probe(
         loss = "l2"
         report["model"]["loss"] = "l2 (auto: one view)"
     t_prep = time.perf_counter()
-    prob = make_problem(data, face)
-    fit = fit_map(prob, prior_weight=prior_weight, solver=solver, loss=loss, prior=prior, progress=progress)
-    t_fit = time.perf_counter()
     std, method = (None, None)
-    if uncertainty:
-        std, method = posterior_std(fit.problem, fit.cube, fit.prior_weight, loss=loss)
+    if model == "sh":
+        from .parametric import cube_size_for, render_parametric
+        from .parametric import to_cube as parametric_cube
+
+        pf = _fit_parametric_model(data, sh_order, num_lights, loss, report)
+        face = cube_size_for(pf.env) if size == "auto" else int(size)
+        report["model"].update(face_size=face, face_size_auto=cube_size_for(pf.env),
+                               size_rule="cube export: texels finer than the sharpest SH band and light (cube_size_for)",
+                               prior=None, solver="lm")
+        cube = parametric_cube(pf.env, face)
+        model_val = np.asarray(render_parametric(pf.env, data.samples))
+        report["prior_weight"] = {"value": None, "rule": "none: the parametric model is its own prior"}
+        report["solve"] = {"iterations": pf.steps, "converged": pf.converged}
+        t_fit = time.perf_counter()
+        method = "none: not computed for model='sh'"
+        if not pf.converged:
+            raise ConvergenceError(f"the parametric fit (order {pf.order}, {pf.num_lights} lights) did not converge "
+                                   f"in {pf.steps} steps (chi2/N {pf.chi2 / max(lin.size, 1):.3g})")
+    else:
+        prob = make_problem(data, face)
+        fit = fit_map(prob, prior_weight=prior_weight, solver=solver, loss=loss, prior=prior, progress=progress)
+        t_fit = time.perf_counter()
+        cube = fit.cube
+        if uncertainty:
+            std, method = posterior_std(fit.problem, fit.cube, fit.prior_weight, loss=loss)
+        model_val = np.asarray(apply_operator(prob.op, fit.cube.faces))
+        report["prior_weight"] = {"value": fit.prior_weight, "rule": fit.rule}
+        if fit.gcv is not None:
+            report["prior_weight"]["curve"] = fit.gcv.to_dict() if hasattr(fit.gcv, "to_dict") else fit.gcv
+        report["solve"] = {"iterations": fit.steps, "solves": fit.solves, "converged": fit.converged, "history": fit.history}
     t_unc = time.perf_counter()
-    model_val = np.asarray(apply_operator(prob.op, fit.cube.faces))
     resid = np.full((work.height * work.width, 3), np.nan, np.float32)
     resid[pix] = model_val - lin
     resid = resid.reshape(work.height, work.width, 3)
-    r_w = (model_val - lin) / sig
-    active = (~cen) | (r_w < 0)
-    report["prior_weight"] = {"value": fit.prior_weight, "rule": fit.rule}
-    if fit.gcv is not None:
-        report["prior_weight"]["curve"] = fit.gcv.to_dict() if hasattr(fit.gcv, "to_dict") else fit.gcv
-    report["solve"] = {"iterations": fit.steps, "solves": fit.solves, "converged": fit.converged, "history": fit.history}
-    report["residual"] = {"chi2_per_datum": float(np.sum(np.where(active, r_w**2, 0)) / max(active.sum(), 1)),
-                          "rms_relative": float(np.sqrt(np.mean(np.square((model_val - lin)[~cen]))) / max(float(np.mean(lin[~cen])), 1e-12)) if (~cen).any() else None,
-                          "censored_violations": int(np.sum(cen & (r_w < -3)))}
+    report["residual"] = _residual_summary(model_val, lin, sig, cen)
     report["uncertainty"] = {"method": method}
     report["time_s"] = {"prepare": t_prep - t_start, "solve": t_fit - t_prep, "uncertainty": t_unc - t_fit, "total": t_unc - t_start}
-    return FitResult(fit.cube, std, resid, report)
+    return FitResult(cube, std, resid, report)
+
+
+def _residual_summary(model_val, lin, sig, cen) -> dict:
+    """chi^2 per active datum (censored entries only where violated), RMS misfit relative
+    to the mean unclipped value, and the censored entries the model undershoots by > 3 sigma."""
+    r_w = (model_val - lin) / sig
+    active = (~cen) | (r_w < 0)
+    return {"chi2_per_datum": float(np.sum(np.where(active, r_w**2, 0)) / max(active.sum(), 1)),
+            "rms_relative": float(np.sqrt(np.mean(np.square((model_val - lin)[~cen]))) / max(float(np.mean(lin[~cen])), 1e-12)) if (~cen).any() else None,
+            "censored_violations": int(np.sum(cen & (r_w < -3)))}
+
+
+def _per_view(value, n: int, what: str, scalar_len: int | None = None) -> list:
+    """One entry per view: a single value (a string, a number, None, or a ``scalar_len``
+    sequence of numbers such as a circle) is shared by every view; a list must have ``n``
+    entries."""
+    if value is None or isinstance(value, (str, int, float, np.number)):
+        return [value] * n
+    seq = list(value)
+    if scalar_len is not None and len(seq) == scalar_len and all(isinstance(v, (int, float, np.number)) for v in seq):
+        if n == 1:
+            return [tuple(seq)]
+        raise PhotoError(f"give one {what[:-1] if what.endswith('s') else what} per view ({n} views), not one for all")
+    if len(seq) != n:
+        raise PhotoError(f"{len(seq)} {what} for {n} views: give one per view")
+    return seq
+
+
+def _fit_views_probe(loaded, ball_obj, t_start, *, size, sphere, fov, orthographic, roughness, model, rotations,
+                     exposures, prior_weight, loss, spp, margin, max_radius, pixels_per_texel, model_error,
+                     uncertainty) -> FitResult:
+    """:func:`fit_probe` with ``views=True``: each photo located on its own, then
+    :func:`~.multiview.fit_views`; the residual is a list of per-view images."""
+    from .model import ball_samples, render_samples
+    from .multiview import fit_views
+
+    n = len(loaded)
+    if model != "cube":
+        raise ValueError("several views are fitted as a cube map (model='cube')")
+    for ph in loaded:
+        if bool(np.all(np.asarray(ph.clipped))):
+            raise PhotoError(f"every pixel of {ph.source} is clipped: there is nothing to fit")
+    spheres = _per_view(sphere, n, "spheres", scalar_len=3)
+    fovs = _per_view(fov, n, "fields of view")
+    radius = max_radius if ball_obj.roughness == 0 or roughness is not None else _glossy_radius(
+        ball_obj.roughness, pixels_per_texel, max_radius)
+    works, pviews, located = [], [], []
+    for i, ph in enumerate(loaded):
+        w, v, loc, factor, det = _locate(ph, spheres[i], fovs[i], orthographic, None, radius, index=i)
+        works.append(w)
+        pviews.append(v)
+        located.append({**loc, "working_downsample": factor, "photo_size": [ph.width, ph.height]})
+    report: dict[str, Any] = {"photos": [ph.source for ph in loaded], "merged_brackets": False, "views": n,
+                              "per_view_input": located}
+    ball_obj = _resolve_roughness(ball_obj, roughness, works[0], pviews[0], report)
+    margin = 1.0 if margin is None else margin
+    counts = [ball_samples(v, ball_obj.with_roughness(0.0), spp=spp, margin=margin).num_pixels for v in pviews]
+    face, size_auto, size_rule = _face_for(ball_obj, pviews[0], size, spp, margin, pixels_per_texel, sum(counts))
+    loss_used = "huber" if loss == "auto" else loss
+    exif_t = [ph.exposure_time for ph in loaded]
+    mv = fit_views(pviews, works, ball_obj, rotations=rotations, exposures=exposures, size=face,
+                   coarse_size=min(8, face), prior_weight=prior_weight, loss=loss_used, model_error=model_error,
+                   spp=spp, margin=margin, uncertainty=uncertainty)
+    t_fit = time.perf_counter()
+    resid_imgs, model_all, lin_all, sig_all, cen_all = [], [], [], [], []
+    for i, (w, v) in enumerate(zip(works, pviews)):
+        vr = type(v)(v.width, v.height, v.circle, v.fov_deg, None if v.rim is None else np.asarray(v.rim),
+                     np.asarray(mv.rotations[i], np.float64))
+        smp = ball_samples(vr, ball_obj, spp=spp, margin=margin, face_size=face)
+        d = probe_data(w, smp, model_error=model_error, window=texel_window(v.circle.r, face))
+        m = np.asarray(render_samples(mv.map, smp)) * mv.exposures[i]
+        lin = np.asarray(d.value)
+        img = np.full((w.height * w.width, 3), np.nan, np.float32)
+        img[np.asarray(smp.pixel)] = m - lin
+        resid_imgs.append(img.reshape(w.height, w.width, 3))
+        model_all.append(m), lin_all.append(lin), sig_all.append(np.asarray(d.sigma)), cen_all.append(np.asarray(d.censored))
+    report["sphere"] = located[0]["sphere"]
+    report["model"] = {"camera": located[0]["camera"], "ball": ball_obj.name, "ball_kind": ball_obj.kind,
+                       "ball_roughness": ball_obj.roughness, "tint": [float(t) for t in np.asarray(ball_obj.tint)],
+                       "map": "cube", "face_size": face, "face_size_auto": size_auto,
+                       "size_rule": size_rule + " (ball pixels of every view together)", "ball_pixels": counts,
+                       "loss": loss_used + (" (auto: several views)" if loss == "auto" else ""), "prior": "relative",
+                       "frame": "view 0's camera frame"}
+    report["views_fit"] = mv.report
+    report["rotations"] = [np.asarray(r).tolist() for r in mv.rotations]
+    report["exposures"] = {"scale": mv.exposures,
+                           "exif_ratio": [None if t is None or exif_t[0] is None else float(t) / float(exif_t[0]) for t in exif_t]}
+    report["prior_weight"] = {"value": mv.report["joint"]["prior_weight"], "rule": mv.report["joint"].get("rule")}
+    report["solve"] = {"iterations": mv.report["joint"]["iterations"], "solves": mv.report["joint"]["solves"],
+                       "converged": mv.report["joint"]["converged"]}
+    report["residual"] = _residual_summary(*(np.concatenate(a) for a in (model_all, lin_all, sig_all, cen_all)))
+    report["uncertainty"] = {"method": "posterior std of the joint solve" if uncertainty else None}
+    report["time_s"] = {"solve": t_fit - t_start, "total": time.perf_counter() - t_start}
+    return FitResult(mv.map, mv.uncertainty, resid_imgs, report)
 
 
 def demo_fit(size: int = 256, face: int = 16, noise: float = 0.01, seed: int = 0, fov: float = 20.0,

@@ -30,6 +30,7 @@ at the top-left corner of the image, pixel ``(i, j)`` covers ``[j, j+1] x [i, i+
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -61,11 +62,19 @@ class SphereCircle(NamedTuple):
 
 
 class Ball(eqx.Module):
-    """Reflectance of the probe ball: a perfect mirror or a conductor (complex IOR), times a tint.
+    """Reflectance of the probe ball: a perfect mirror or a conductor (complex IOR), times a
+    tint, smooth or rough.
 
     ``eta``, ``k``: (3,) complex index of refraction per linear-sRGB channel (ignored for
     ``kind == "mirror"``); ``tint``: (3,) global scale (e.g. an exposure or a measured
-    albedo correction). ``reflectance(cos)`` = tint * F(cos).
+    albedo correction). ``reflectance(cos)`` = tint * F(cos). ``roughness``: the
+    perceptual GGX roughness ``r`` in [0, 1] of :mod:`envmap_jax.render.materials`
+    (GGX ``alpha = r^2``, Mitsuba 3's ``roughconductor`` ``alpha``); ``0`` is a smooth
+    ball (the mirror model of this module), ``> 0`` a glossy one, whose pixels
+    :func:`ball_samples` draws from the GGX lobe (:mod:`.glossy`). Static: it picks the
+    sampling of the operator, it is not a differentiable parameter (fit it with
+    :func:`envmap_jax.inverse.glossy.fit_roughness`). Raises :class:`MaterialError`
+    for a roughness outside [0, 1] or NaN.
     """
 
     eta: Float[Array, "3"]
@@ -73,6 +82,20 @@ class Ball(eqx.Module):
     tint: Float[Array, "3"]
     kind: str = eqx.field(static=True, default="conductor")
     name: str = eqx.field(static=True, default="chrome")
+    roughness: float = eqx.field(static=True, default=0.0, converter=float)
+
+    def __check_init__(self):
+        if not (0.0 <= self.roughness <= 1.0):  # NaN fails both comparisons
+            raise MaterialError(f"ball roughness must lie in [0, 1] (perceptual, alpha = r^2); got {self.roughness}")
+
+    @property
+    def alpha(self) -> float:
+        """GGX ``alpha = roughness^2``."""
+        return self.roughness * self.roughness
+
+    def with_roughness(self, roughness: float) -> "Ball":
+        """The same ball (Fresnel, tint, name) with another roughness."""
+        return Ball(self.eta, self.k, self.tint, self.kind, self.name, roughness)
 
     def reflectance(self, cos: Float[Array, "..."]) -> Float[Array, "... 3"]:
         """``tint * F(cos)`` (..., 3); ``cos`` is clamped to [0, 1]."""
@@ -84,20 +107,54 @@ class Ball(eqx.Module):
         return self.tint * fresnel_conductor(cos, self.eta, self.k)
 
 
-def parse_ball(spec: str | Ball = "chrome", tint=(1.0, 1.0, 1.0)) -> Ball:
+def parse_ball(spec: "str | Ball" = "chrome", tint=(1.0, 1.0, 1.0)) -> Ball:
     """A :class:`Ball` from a material string: ``mirror`` (F = 1) or a conductor preset
     of :data:`envmap_jax.render.shading.CONDUCTOR_PRESETS` (``chrome``, ``silver``,
     ``aluminium``, ``gold``; Mitsuba 3's constants), optionally ``NAME*SCALE`` for a tint
-    (``chrome*0.9``). Raises :class:`MaterialError` for anything else.
+    (``chrome*0.9``). Rough balls take the render module's material strings
+    (:func:`envmap_jax.render.materials.parse_material`, the grammar of ``render
+    --material``): ``chrome:0.2``, ``conductor:chrome,0.2``, ``conductor:ETA_R,ETA_G,ETA_B,
+    K_R,K_G,K_B,0.2`` (explicit IOR) or ``ggx:0.2`` (a rough ball with F = 1), each
+    optionally ``*SCALE`` (``chrome:0.2*0.9``); the number is the perceptual roughness
+    (GGX alpha = r^2). A :class:`Ball` passes through; a render ``Material`` is converted.
+    Raises :class:`MaterialError` for anything else (other materials, a roughness
+    outside [0, 1], NaN).
     """
     if isinstance(spec, Ball):
         return spec
+    from ..render.materials import Material, parse_material
     from ..render.shading import CONDUCTOR_PRESETS
 
-    text = str(spec).strip().lower()
+    def from_material(spec, material, tint) -> Ball:
+        """A :class:`Ball` from a render :class:`~envmap_jax.render.materials.Material`: only
+        specular materials with no Fresnel (``ggx:R``: a rough perfect reflector) or a
+        conductor's (``conductor:...``, ``chrome:R``) describe a probe ball."""
+        if material.kind != "specular" or material.fresnel not in ("none", "conductor"):
+            what = material.kind if material.kind != "specular" else f"{material.fresnel} specular"
+            raise MaterialError(
+                f"ball material {spec!r} is a {what} material; a probe ball must be 'mirror', 'ggx:R' or a conductor "
+                "('chrome', 'chrome:R', 'conductor:NAME[,R]', 'conductor:ETA_R,ETA_G,ETA_B,K_R,K_G,K_B[,R]'), optionally *SCALE"
+            )
+        # Material holds float32 numbers: the shortest decimal that round-trips in float32
+        # gives back the roughness as written ("chrome:0.2" -> 0.2, not 0.20000000298).
+        rough = float(str(np.float32(material.roughness)))
+        tint = tint * material.tint
+        if material.fresnel == "none":
+            name = "mirror" if rough == 0.0 else (material.name or "ggx")
+            zeros = jnp.zeros(3, jnp.float32)
+            return Ball(zeros, zeros, tint, "mirror", name, rough)
+        return Ball(jnp.asarray(material.eta, jnp.float32), jnp.asarray(material.k, jnp.float32), tint, "conductor",
+                    material.name or "conductor", rough)
+
+    if isinstance(spec, Material):
+        return from_material(spec.name or "material", spec, jnp.asarray(tint, jnp.float32))
+    if not isinstance(spec, str):
+        raise MaterialError(f"a ball must be a material string or a Ball, not {type(spec).__name__}")
+    text = spec.strip().lower()
     scale = 1.0
     if "*" in text:
         text, s = text.split("*", 1)
+        text = text.strip()
         try:
             scale = float(s)
         except ValueError:
@@ -112,9 +169,12 @@ def parse_ball(spec: str | Ball = "chrome", tint=(1.0, 1.0, 1.0)) -> Ball:
     if text in CONDUCTOR_PRESETS:
         p = CONDUCTOR_PRESETS[text]
         return Ball(jnp.asarray(p["eta"], jnp.float32), jnp.asarray(p["k"], jnp.float32), tint, "conductor", text)
-    raise MaterialError(
-        f"unknown ball material {spec!r}; use 'mirror' or one of {sorted(CONDUCTOR_PRESETS)} (optionally NAME*SCALE)"
-    )
+    if ":" not in text:
+        raise MaterialError(
+            f"unknown ball material {spec!r}; use 'mirror' or one of {sorted(CONDUCTOR_PRESETS)} (optionally NAME*SCALE), "
+            "or a rough ball such as 'chrome:0.2', 'conductor:chrome,0.2' or 'ggx:0.2'"
+        )
+    return from_material(spec, parse_material(text), tint)
 
 
 # --------------------------------------------------------------------------------------
@@ -188,6 +248,28 @@ def sphere_centre(view: ProbeView) -> Float[Array, "3"]:
     return axis / jnp.sin(alpha)
 
 
+@functools.partial(jax.jit, static_argnames=("width", "height"))
+def _perspective_hit(camera, centre: Float[Array, "3"], x: Float[Array, "..."], y: Float[Array, "..."],
+                     width: int, height: int):
+    """Unit camera rays ``u`` through ``(x, y)``, the unit ball's normal where they hit it
+    (ball at ``centre``, camera frame) and the hit mask. Under one jit: run op by op,
+    each new sample shape cost ~4.6 s of small compilations (measured), jitted ~1 s."""
+    from ..render.camera import rays_from_raster
+    from ..render.geometry import intersect_sphere
+
+    _, u = rays_from_raster(camera, x, y, width, height)
+    g = intersect_sphere(jnp.zeros_like(u), u, center=centre, radius=1.0)
+    return u, g.normal, g.mask
+
+
+@functools.partial(jax.jit, static_argnames=("width", "height"))
+def _perspective_mirror(camera, centre, x, y, width: int, height: int):
+    """Mirror directions ``u - 2 (u . n) n``, clamped incidence cosines ``-u . n`` and hit mask."""
+    u, n, hit = _perspective_hit(camera, centre, x, y, width, height)
+    cos_signed = -jnp.sum(u * n, axis=-1)
+    return u + 2.0 * cos_signed[..., None] * n, jnp.clip(cos_signed, 0.0, 1.0), hit
+
+
 class SampleGeometry(NamedTuple):
     """Per-sample geometry: map directions ``dirs`` (..., 3), ``cos`` between ray and normal,
     and ``hit`` (True where the sample sees the ball)."""
@@ -216,14 +298,7 @@ def sample_geometry(view: ProbeView, x: Float[Array, "..."], y: Float[Array, "..
         dirs = mirrorball_ab_to_dir(a, b)
         cos = safe_sqrt(1.0 - rho2)
     else:
-        from ..render.geometry import intersect_sphere
-
-        u = pixel_rays(view, x, y)
-        g = intersect_sphere(jnp.zeros_like(u), u, center=sphere_centre(view), radius=1.0)
-        cos_signed = -jnp.sum(u * g.normal, axis=-1)
-        dirs = u + 2.0 * cos_signed[..., None] * g.normal
-        hit = g.mask
-        cos = jnp.clip(cos_signed, 0.0, 1.0)
+        dirs, cos, hit = _perspective_mirror(_camera(view), sphere_centre(view), x, y, view.width, view.height)
     dirs = safe_normalize(dirs)
     if view.rotation is not None:
         dirs = jnp.einsum("ij,...j->...i", jnp.asarray(view.rotation, dirs.dtype), dirs)
@@ -261,7 +336,13 @@ def _subpixel_grid(spp: int) -> np.ndarray:
 
 
 def ball_samples(
-    view: ProbeView, ball: Ball, spp: int = 2, margin: float = 0.0, photo_index: int = 0
+    view: ProbeView,
+    ball: "Ball | str",
+    spp: int = 2,
+    margin: float = 0.0,
+    photo_index: int = 0,
+    lobe_samples: int | None = None,
+    face_size: int | None = None,
 ) -> ProbeSamples:
     """Samples of every pixel lying entirely on the ball (``spp x spp`` per pixel).
 
@@ -269,7 +350,15 @@ def ball_samples(
     ``margin`` pixels inside the outline (real outlines are known to about a pixel and rim
     pixels mix ball and background, so they are not data). Raises
     :class:`SphereNotFoundError` if no pixel qualifies or the ball is cut by the frame.
+
+    A glossy ball (``ball.roughness > 0``) replaces each sub-pixel sample's mirror
+    direction by ``lobe_samples`` GGX lobe directions and weights
+    (:func:`envmap_jax.inverse.glossy.glossy_samples`; ``None``: the rule of
+    :func:`envmap_jax.inverse.glossy.default_lobe_samples` for the cube face
+    ``face_size``, by default the face :func:`envmap_jax.inverse.glossy.glossy_face_size`
+    chooses for this ball and pixel count); a smooth ball ignores both.
     """
+    ball = parse_ball(ball)
     c = view.circle
     if not (c.r > 0 and math.isfinite(c.r)):
         raise SphereNotFoundError(f"sphere radius must be positive; got {c.r}")
@@ -294,9 +383,15 @@ def ball_samples(
     if not keep.any():
         raise SphereNotFoundError(f"sphere {tuple(c)} covers no whole pixel of the photo")
     idx = np.nonzero(keep)[0]
+    pixel = jnp.asarray(ii[idx] * view.width + jj[idx], jnp.int32)
+    photo = jnp.full(idx.shape, photo_index, jnp.int32)
+    if ball.roughness > 0.0:
+        from .glossy import glossy_samples
+
+        return glossy_samples(view, ball, xs[idx], ys[idx], pixel, photo, lobe_samples=lobe_samples, face_size=face_size)
     return ProbeSamples(
-        pixel=jnp.asarray(ii[idx] * view.width + jj[idx], jnp.int32),
-        photo=jnp.full(idx.shape, photo_index, jnp.int32),
+        pixel=pixel,
+        photo=photo,
         dirs=geo.dirs[idx],
         reflectance=ball.reflectance(geo.cos[idx]),
     )
