@@ -227,3 +227,13 @@ def test_fit_probe_rough_ball_chooses_face_and_working_size():
     rel = np.median(np.abs(est - truth)[front] / truth[front])
     print("median relative error, front texels", rel)
     assert rel < 0.12  # measured 0.075 (face 8: each texel averages 11 degrees of the lamps' edges)
+    # The roughness fitted instead of given: searched on a ball of at most 64 px radius,
+    # then the photo reduced and the face chosen for the roughness found.
+    fitted = F.fit_probe(photo, sphere=tuple(circle), fov=fov, ball="chrome", roughness="fit", uncertainty=False)
+    rr = fitted.report["ball_roughness"]
+    print("fitted roughness", rr["value"], fitted.report["model"]["face_size"], fitted.report["model"]["working_downsample"])
+    assert rr["source"].startswith("fitted") and abs(rr["value"] - 0.3) < 0.08  # measured 0.285
+    assert fitted.report["model"]["face_size"] == glossy_face_size(rr["value"])
+    assert fitted.report["model"]["working_downsample"] >= 2
+    with pytest.raises(Exception, match="roughness"):
+        F.fit_probe(photo, sphere=tuple(circle), fov=fov, roughness=1.5)

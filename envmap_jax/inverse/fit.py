@@ -674,21 +674,21 @@ def concat_data(parts: list[ProbeData]) -> ProbeData:
                      *(jnp.concatenate([getattr(p, f) for p in parts]) for f in ("value", "sigma", "censored")))
 
 
-def _locate(photo, sphere, fov, orthographic, rotation, max_radius: int, index: int | None = None):
-    """The ball in ``photo``: detected or given, the camera (field of view given, from
-    EXIF, or orthographic) and the working photo, box-reduced so the ball's radius is at
-    most ``max_radius`` pixels. Returns (working photo, ProbeView, report entries, factor,
-    detection or None)."""
+def _locate(photo, sphere, fov, orthographic, rotation, max_radius: int, index: int | None = None, detection=None):
+    """The ball in ``photo``: detected (or an earlier ``detection`` of it reused) or given,
+    the camera (field of view given, from EXIF, or orthographic) and the working photo,
+    box-reduced so the ball's radius is at most ``max_radius`` pixels. Returns (working
+    photo, ProbeView, report entries, factor, detection or None)."""
     from .detect import detect_sphere
     from .model import ProbeView, SphereCircle
     from .photo import downsample_photo
 
     where = "" if index is None else f" (view {index}, {photo.source})"
-    detection = None
     if isinstance(sphere, str):
         if sphere != "auto":
             raise ValueError(f"sphere must be 'auto' or (cx, cy, r); got {sphere!r}")
-        detection = detect_sphere(np.asarray(photo.linear), linear=True)
+        if detection is None:
+            detection = detect_sphere(np.asarray(photo.linear), linear=True)
         circle = detection.circle
         sph = {"source": "detected", **detection.to_dict()}
     else:
@@ -713,6 +713,9 @@ def _locate(photo, sphere, fov, orthographic, rotation, max_radius: int, index: 
                      None if rotation is None else np.asarray(rotation, np.float64))
     camera = "orthographic" if orthographic else f"perspective fov {float(fov):.4g} deg ({fov_source})"
     return work, view, {"sphere": sph, "camera": camera}, factor, detection
+
+
+_ROUGHNESS_RADIUS = 64
 
 
 def _glossy_radius(roughness: float, pixels_per_texel: float, max_radius: int) -> int:
@@ -880,6 +883,9 @@ def fit_probe(
         raise ValueError(f"loss must be auto, l2, huber or cauchy; got {loss!r}")
     if not (model_error >= 0 and math.isfinite(model_error)):
         raise ValueError(f"model_error must be a number >= 0; got {model_error}")
+    if roughness is not None and not (roughness == "fit" or (isinstance(roughness, (int, float, np.number))
+                                                             and 0.0 <= float(roughness) <= 1.0)):
+        raise MaterialError(f"roughness must be a number in [0, 1] (perceptual, alpha = r^2) or 'fit'; got {roughness!r}")
     plist = list(photos) if isinstance(photos, (list, tuple)) else [photos]
     if not plist:
         raise PhotoError("no photo given")
@@ -905,15 +911,28 @@ def fit_probe(
 
     report: dict[str, Any] = {"photos": [ph.source for ph in loaded], "merged_brackets": len(loaded) > 1,
                               "photo_size": [photo.width, photo.height]}
-    # A rough ball given in the ball string limits the working resolution before anything
-    # is sampled; a fitted roughness is found at the mirror-ball resolution, then applied.
-    radius = max_radius if ball_obj.roughness == 0 or roughness is not None else _glossy_radius(
-        ball_obj.roughness, pixels_per_texel, max_radius)
+    # A rough ball limits the working resolution before anything is sampled. A fitted
+    # roughness is searched on a ball of at most _ROUGHNESS_RADIUS pixels (its face-16
+    # coarse maps need ~2000 pixels, and each pixel costs 128 lobe samples per candidate),
+    # and the photo is then reduced for the roughness found.
+    fit_rough = isinstance(roughness, str) and roughness == "fit"
+    if fit_rough:
+        radius = min(max_radius, _ROUGHNESS_RADIUS)
+    elif roughness is None and ball_obj.roughness > 0:
+        radius = _glossy_radius(ball_obj.roughness, pixels_per_texel, max_radius)
+    else:
+        radius = max_radius if roughness is None or float(roughness) == 0 else _glossy_radius(
+            float(roughness), pixels_per_texel, max_radius)
     work, view, located, factor, detection = _locate(photo, sphere, fov, orthographic, rotation, radius)
     report["sphere"] = located["sphere"]
     if margin is None:
         margin = 1.0 if detection is not None else 0.5
     ball_obj = _resolve_roughness(ball_obj, roughness, work, view, report)
+    if fit_rough:
+        radius = max_radius if ball_obj.roughness == 0 else _glossy_radius(ball_obj.roughness, pixels_per_texel,
+                                                                           max_radius)
+        work, view, located, factor, _ = _locate(photo, sphere, fov, orthographic, rotation, radius,
+                                                 detection=detection)
     if model == "sh" and ball_obj.roughness > 0:
         raise MaterialError("model='sh' is for smooth balls (its lights are averaged over a mirror pixel's footprint); "
                             f"ball {ball_obj.name!r} has roughness {ball_obj.roughness:g}: use model='cube'")
