@@ -175,15 +175,12 @@ def sample_frames(view: ProbeView, x: Float[Array, "..."], y: Float[Array, "..."
     The mirror direction ``2 (n . v) n - v`` is :func:`~.model.sample_geometry`'s.
     """
     from ..maps.sphere import safe_sqrt
-    from .model import _camera, _perspective_hit, sphere_centre
+    from .model import _camera, _perspective_hit, orthographic_ab, sphere_centre
 
     x = jnp.asarray(x, jnp.float32)
     y = jnp.asarray(y, jnp.float32)
-    c = view.circle
     if view.orthographic:
-        a = (x - c.cx) / c.r
-        b = (c.cy - y) / c.r
-        rho2 = a * a + b * b
+        a, b, rho2 = orthographic_ab(view, x, y)
         n = jnp.stack([a, b, safe_sqrt(1.0 - rho2)], axis=-1)
         v = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0], jnp.float32), n.shape)
         return SampleFrames(safe_normalize(n), v, rho2 <= 1.0)

@@ -270,6 +270,15 @@ def _perspective_mirror(camera, centre, x, y, width: int, height: int):
     return u + 2.0 * cos_signed[..., None] * n, jnp.clip(cos_signed, 0.0, 1.0), hit
 
 
+def orthographic_ab(view: ProbeView, x: Float[Array, "..."], y: Float[Array, "..."]):
+    """Raster ``(x, y)`` as the normalised position ``(a, b)`` on an orthographic view's
+    ball outline (``a`` right, ``b`` up, the outline at ``a^2 + b^2 = 1``) and ``rho^2``."""
+    c = view.circle
+    a = (x - c.cx) / c.r
+    b = (c.cy - y) / c.r
+    return a, b, a * a + b * b
+
+
 class SampleGeometry(NamedTuple):
     """Per-sample geometry: map directions ``dirs`` (..., 3), ``cos`` between ray and normal,
     and ``hit`` (True where the sample sees the ball)."""
@@ -291,9 +300,7 @@ def sample_geometry(view: ProbeView, x: Float[Array, "..."], y: Float[Array, "..
     y = jnp.asarray(y, jnp.float32)
     c = view.circle
     if view.orthographic:
-        a = (x - c.cx) / c.r
-        b = (c.cy - y) / c.r
-        rho2 = a * a + b * b
+        a, b, rho2 = orthographic_ab(view, x, y)
         hit = rho2 <= 1.0
         dirs = mirrorball_ab_to_dir(a, b)
         cos = safe_sqrt(1.0 - rho2)

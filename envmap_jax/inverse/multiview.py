@@ -1031,6 +1031,21 @@ def fit_views(
             "last_change_deg": est.last_change_deg, "reference_observed_fraction": float(ref.observed.mean()),
             "reference_bounded_fraction": float(ref.bounded.mean()), **extra})
 
+    def against_others(i, face, stage, fix_rotation):
+        """Refine view ``i``'s rotation (unless fixed) and exposure against the map of all
+        the other views at face ``face``."""
+        members = [j for j in range(n) if j != i]
+        ref = reference(members, face)
+        est = refine_rotation(rows[i], ref, rots[i], fix_rotation=fix_rotation, loss=rotation_loss,
+                              log_exposure=math.log(exps[i]))
+        if est.overlap < min_overlap:
+            raise ViewOverlapError(f"view {i} overlaps views {members} on only {est.overlap:.1%} of its pixels")
+        if not fix_rotation:
+            rots[i] = est.rotation
+        if not known_exp[i]:
+            exps[i] = est.exposure
+        record(i, stage, est, ref, reference_views=members)
+
     # Stage 1: view 0 alone as the reference (coarse for the search, fine for the LM).
     t0 = time.perf_counter()
     todo = sorted(set(need_rot) | set(need_exp))
@@ -1073,17 +1088,7 @@ def fit_views(
     t0 = time.perf_counter()
     for rnd in range(int(rounds) if n > 2 else 0):
         for i in todo:
-            members = [j for j in range(n) if j != i]
-            ref = reference(members, size)
-            est = refine_rotation(rows[i], ref, rots[i], fix_rotation=i not in need_rot, loss=rotation_loss,
-                                  log_exposure=math.log(exps[i]))
-            if est.overlap < min_overlap:
-                raise ViewOverlapError(f"view {i} overlaps views {members} on only {est.overlap:.1%} of its pixels")
-            if i in need_rot:
-                rots[i] = est.rotation
-            if not known_exp[i]:
-                exps[i] = est.exposure
-            record(i, f"leave-one-out round {rnd + 1}", est, ref, reference_views=members)
+            against_others(i, size, f"leave-one-out round {rnd + 1}", fix_rotation=i not in need_rot)
     timing["rounds"] = time.perf_counter() - t0
 
     # Stage 3: the rotations polished against finer references (the misfit against a
@@ -1094,15 +1099,7 @@ def fit_views(
     fine = 2 * int(size) if polish_size == "auto" else (None if polish_size is None else int(polish_size))
     polish = [i for i in need_rot] if fine is not None and fine > size else []
     for i in polish:
-        members = [j for j in range(n) if j != i]
-        ref = reference(members, fine)
-        est = refine_rotation(rows[i], ref, rots[i], loss=rotation_loss, log_exposure=math.log(exps[i]))
-        if est.overlap < min_overlap:
-            raise ViewOverlapError(f"view {i} overlaps views {members} on only {est.overlap:.1%} of its pixels")
-        rots[i] = est.rotation
-        if not known_exp[i]:
-            exps[i] = est.exposure
-        record(i, f"polish at face {fine}", est, ref, reference_views=members)
+        against_others(i, fine, f"polish at face {fine}", fix_rotation=False)
     timing["polish"] = time.perf_counter() - t0
 
     # Stage 4: the joint map.
