@@ -95,14 +95,17 @@ def test_fit_mitsuba_photo_potsdamer_small():
 
 def test_fit_mitsuba_photo_keeps_the_sun_small():
     """rooitou_park: the sun carries most of the power; the fit must keep it (the diffuse
-    sphere's colour depends on it). Face 8 over-spreads it a little."""
+    sphere's colour depends on it). The photo's peak is 3e4 times its median, so the fit
+    uses the area model (a texel of the sun's power, not a bilinear peak that holds too
+    much: with it, power 1.31 and 1.29 degrees)."""
     truth = _truth("rooitou_park", 64)
     fit, _ = _fit(truth, 128, 16)
     m, _, _ = E.evaluate_fit(fit, truth, _camera(), 32, 4, {"diffuse": "diffuse:0.8"}, oracle=False)
     print(VARIANT, m)
-    assert 0.8 < float(np.mean(m["power_ratio"])) < 1.6  # measured 1.31
-    assert m["spheres"]["diffuse"]["si_rmse"] < 0.05  # measured 0.025
-    assert m["spheres"]["diffuse"]["angular_deg"] < 2.0  # measured 1.29
+    assert fit.report["model"]["interpolation"] == "area"
+    assert 0.9 < float(np.mean(m["power_ratio"])) < 1.15  # measured 1.006
+    assert m["spheres"]["diffuse"]["si_rmse"] < 0.05  # measured 0.031
+    assert m["spheres"]["diffuse"]["angular_deg"] < 1.0  # measured 0.54
 
 
 @pytest.mark.slow
@@ -113,13 +116,16 @@ def test_fit_mitsuba_photo_keeps_the_sun_small():
     # Relative prior (session 2 default), 32 spp: rooitou PSNR 35.1, si 0.025, angle 1.35 deg,
     # power 1.29 (slightly worse at this size, where the plain prior's weight was pinned at
     # 1e-6; at 512^2 the plain prior's discrepancy weight smeared the sun: 16.2 deg, relative 1.07).
-    ("rooitou_park", (33.0, 0.04, 1.6, (0.85, 1.4))),
-    ("st_fagans_interior", (26.0, 0.06, 1.3, (0.65, 1.1))),
+    # Area model for bright sources (session 3 default, both maps qualify): rooitou PSNR 47.3,
+    # si 0.015, angle 0.36 deg, power 1.013; st_fagans PSNR 40.6, si 0.0031, angle 0.096 deg,
+    # power 0.998.
+    ("rooitou_park", (42.0, 0.03, 0.8, (0.9, 1.15))),
+    ("st_fagans_interior", (36.0, 0.015, 0.4, (0.9, 1.1))),
 ])
 def test_fit_mitsuba_photo_256(name, bounds):
     """256^2 HDR photo of a 256x128 map, face 16 (auto rule). The issue's diffuse targets
-    (angle < 1 deg, si-RMSE < 0.05) were met when measured, narrowly; the bounds allow
-    for the sampler (32 spp here) and the render size."""
+    (angle < 1 deg, si-RMSE < 0.05) are met with room; the bounds allow for the sampler
+    (32 spp here) and the render size."""
     psnr_min, si_max, ang_max, (p_lo, p_hi) = bounds
     truth = _truth(name, 128)
     fit, _ = _fit(truth, 256, 32)
@@ -148,5 +154,5 @@ def test_fit_mitsuba_ldr_photo_auto_detection():
     # lamp without over-predicting its unclipped neighbours.
     m, _, _ = E.evaluate_fit(fit, truth, _camera(), 48, 4, MATS_FAST, oracle=False)
     print(VARIANT, m)
-    assert m["spheres"]["diffuse"]["angular_deg"] < 6.0  # measured 4.3 (clipped lamps: lower bounds only)
-    assert m["spheres"]["diffuse"]["si_rmse"] < 0.25  # measured 0.17
+    assert m["spheres"]["diffuse"]["angular_deg"] < 6.0  # measured 4.0 (clipped lamps: lower bounds only)
+    assert m["spheres"]["diffuse"]["si_rmse"] < 0.25  # measured 0.13 (power 0.44: what the clipping hides)

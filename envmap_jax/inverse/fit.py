@@ -405,9 +405,10 @@ class Problem(NamedTuple):
         return self._replace(edge_w=jnp.square(self.map_scale / (self.map_scale + m)))
 
 
-def make_problem(data: ProbeData, size: int) -> Problem:
-    """Build the sparse operator for face ``size`` and the solver's fixed arrays."""
-    op = probe_operator(data.samples, size)
+def make_problem(data: ProbeData, size: int, interpolation: str = "bilinear") -> Problem:
+    """Build the sparse operator for face ``size`` (``interpolation``: see
+    :func:`~.model.probe_operator`) and the solver's fixed arrays."""
+    op = probe_operator(data.samples, size, interpolation)
     refl = jnp.mean(data.samples.reflectance, axis=1)
     return Problem(op, data.value, data.sigma, data.censored, _diag_majoriser(op, data.sigma),
                    map_scale(data.value, data.censored, refl))
@@ -809,6 +810,7 @@ def fit_probe(
     views: bool = False,
     rotations=None,
     exposures=None,
+    interpolation: str = "auto",
     exposure_times=None,
     response="srgb",
     clip_level: float = 0.98,
@@ -855,6 +857,12 @@ def fit_probe(
     its sharpest part needs, :func:`~.parametric.cube_size_for`); smooth balls only, and
     no per-texel uncertainty (``uncertainty`` is None).
 
+    ``interpolation``: how a pixel sees the texels (:func:`~.model.probe_operator`):
+    ``"bilinear"``, ``"area"`` (box: each texel the mean radiance of its solid angle) or
+    ``"auto"``: area where the photo holds a source far brighter than its surroundings
+    (brightest unclipped ball pixel over 100 times the median, or any clipped pixel),
+    bilinear otherwise (:func:`_choose_interpolation`). Several views use bilinear.
+
     The photo is box-reduced so the ball radius is at most ``max_radius`` pixels (a rough
     ball: twice what its face needs, :func:`_glossy_radius`). ``model_error``: error
     relative to the local maximum added in quadrature to the noise (:func:`probe_data`;
@@ -879,6 +887,8 @@ def fit_probe(
     t_start = time.perf_counter()
     if model not in ("cube", "sh"):
         raise ValueError(f"model must be 'cube' or 'sh'; got {model!r}")
+    if interpolation not in ("auto", "bilinear", "area"):
+        raise ValueError(f"interpolation must be 'auto', 'bilinear' or 'area'; got {interpolation!r}")
     if loss not in ("auto", "l2", "huber", "cauchy"):
         raise ValueError(f"loss must be auto, l2, huber or cauchy; got {loss!r}")
     if not (model_error >= 0 and math.isfinite(model_error)):
@@ -979,7 +989,9 @@ def fit_probe(
             raise ConvergenceError(f"the parametric fit (order {pf.order}, {pf.num_lights} lights) did not converge "
                                    f"in {pf.steps} steps (chi2/N {pf.chi2 / max(lin.size, 1):.3g})")
     else:
-        prob = make_problem(data, face)
+        interpolation, rule = _choose_interpolation(lin, cen, interpolation)
+        report["model"].update(interpolation=interpolation, interpolation_rule=rule)
+        prob = make_problem(data, face, interpolation)
         fit = fit_map(prob, prior_weight=prior_weight, solver=solver, loss=loss, prior=prior, progress=progress)
         t_fit = time.perf_counter()
         cube = fit.cube
@@ -998,6 +1010,28 @@ def fit_probe(
     report["uncertainty"] = {"method": method}
     report["time_s"] = {"prepare": t_prep - t_start, "solve": t_fit - t_prep, "uncertainty": t_unc - t_fit, "total": t_unc - t_start}
     return FitResult(cube, std, resid, report)
+
+
+_PEAK_RATIO_AREA = 100.0
+
+
+def _choose_interpolation(lin: np.ndarray, cen: np.ndarray, requested: str) -> tuple[str, str]:
+    """``"area"`` when the ball's brightest unclipped pixel (mean of RGB) exceeds
+    ``_PEAK_RATIO_AREA`` times the median or any pixel is clipped (a source brighter than
+    the photo records), else ``"bilinear"``; a requested mode passes through. Measured on
+    Mitsuba photos (128^2, face 8; diffuse re-render angular error, bilinear / area):
+    rooitou_park (a sun, peak / median 3.2e4) 1.38 / 0.65 degrees, st_fagans_interior
+    (lamps, 182) 0.41 / 0.42 with si-RMSE 0.026 / 0.014, potsdamer_platz (overcast, 43)
+    0.021 / 0.075: a smooth map is better served by the smooth model."""
+    if requested != "auto":
+        return requested, "given"
+    lum = lin.mean(axis=-1)
+    ok = ~cen.any(axis=-1)
+    ratio = float(lum[ok].max() / max(float(np.median(lum[ok])), 1e-30)) if ok.any() else math.inf
+    if cen.any() or ratio > _PEAK_RATIO_AREA:
+        why = f"{float(cen.mean()):.2%} clipped" if cen.any() else f"peak / median {ratio:.3g} > {_PEAK_RATIO_AREA:g}"
+        return "area", f"auto: a bright source ({why}): texel means, power kept"
+    return "bilinear", f"auto: no bright source (peak / median {ratio:.3g} <= {_PEAK_RATIO_AREA:g})"
 
 
 def _residual_summary(model_val, lin, sig, cen) -> dict:

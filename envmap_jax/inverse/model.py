@@ -460,7 +460,8 @@ class ProbeOperator(eqx.Module):
     """``A`` of :func:`render_samples` as a sparse (P x 6 S^2) matrix per channel, COO.
 
     ``rows`` (nnz,) pixel of each entry (sorted), ``cols`` (nnz,) flat texel index into
-    (6, S, S), ``vals`` (nnz, 3) per-channel weight ``mean_k reflectance * bilinear``,
+    (6, S, S), ``vals`` (nnz, 3) per-channel weight ``mean_k reflectance * bilinear``
+    (or ``* [sample in texel]``, :func:`probe_operator`'s ``interpolation="area"``),
     duplicates within a pixel merged. Built once by :func:`probe_operator`; products
     are one gather and one segment sum (``A^T``: by ``jax.linear_transpose``, a scatter).
     """
@@ -509,9 +510,11 @@ def _pad_sources(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.concatenate(pad_idx), np.concatenate(tex_idx), np.concatenate(weight)
 
 
-def _bilinear_taps(dirs: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+def _bilinear_taps(dirs: np.ndarray, size: int, interpolation: str = "bilinear") -> tuple[np.ndarray, np.ndarray]:
     """Padded-face flat indices (..., 4) and weights (..., 4) of the seamless bilinear
-    lookup (the arithmetic of ``lookup_cube``: ``x = s S + 1/2`` in the padded face)."""
+    lookup (the arithmetic of ``lookup_cube``: ``x = s S + 1/2`` in the padded face), or
+    with ``interpolation="area"`` the one texel each direction falls in (..., 1), weight 1
+    (padded texel ``j`` is centred at ``x = j``, so the nearest one is ``round(x)``)."""
     from ..maps.cubemap import face_st
 
     face, s, t = (np.asarray(a) for a in face_st(jnp.asarray(dirs, jnp.float32)))
@@ -523,25 +526,42 @@ def _bilinear_taps(dirs: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]
     fx = np.clip(x - x0, 0.0, 1.0)
     fy = np.clip(y - y0, 0.0, 1.0)
     base = (face.astype(np.int64) * p + y0.astype(np.int64)) * p + x0.astype(np.int64)
+    if interpolation == "area":
+        idx = (base + np.rint(fx).astype(np.int64) + p * np.rint(fy).astype(np.int64))[..., None]
+        return idx, np.ones(idx.shape, np.float64)
+    if interpolation != "bilinear":
+        raise ValueError(f"interpolation must be 'bilinear' or 'area'; got {interpolation!r}")
     idx = np.stack([base, base + 1, base + p, base + p + 1], axis=-1)
     w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=-1)
     return idx, w
 
 
-def probe_operator(samples: ProbeSamples, size: int) -> ProbeOperator:
-    """The sparse matrix of :func:`render_samples` for cube face ``size`` (see :class:`ProbeOperator`)."""
+def probe_operator(samples: ProbeSamples, size: int, interpolation: str = "bilinear") -> ProbeOperator:
+    """The sparse matrix of :func:`render_samples` for cube face ``size`` (see :class:`ProbeOperator`).
+
+    ``interpolation``: ``"bilinear"`` (the renderer's seamless lookup: texel values are
+    point samples of a smooth map) or ``"area"``: each sub-pixel sample sees the mean of
+    the texel it falls in, so a pixel is the box-filtered map and a texel holds the mean
+    radiance over its solid angle (what :func:`~envmap_jax.maps.convert.to_cube`
+    rasterises). A source smaller than a texel (a sun) is then one texel of the right
+    power; under the bilinear model the fit must raise the 2 x 2 texels around it into a
+    peak as bright as the pixels that see the sun, and the broad peak holds too much
+    power (measured on a Mitsuba photo of rooitou_park, 256^2 photo, face 16: diffuse
+    re-render angular error 1.33 degrees bilinear, 0.41 area).
+    """
     import scipy.sparse as sp
 
     size = int(size)
     p = size + 2
     num_pixels = samples.num_pixels
     k = samples.dirs.shape[1]
-    idx, w = _bilinear_taps(np.asarray(samples.dirs), size)  # (P, K, 4)
+    idx, w = _bilinear_taps(np.asarray(samples.dirs), size, interpolation)  # (P, K, 4 or 1)
+    taps = idx.shape[-1]
     pad_src = sp.csr_matrix(
         (lambda a, b, c: (c, (a, b)))(*_pad_sources(size)), shape=(6 * p * p, 6 * size * size)
     )
     refl = np.asarray(samples.reflectance, np.float64)  # (P, K, 3)
-    rows = np.repeat(np.arange(num_pixels), k * 4)
+    rows = np.repeat(np.arange(num_pixels), k * taps)
     cols = []
     vals = []
     for c in range(3):
