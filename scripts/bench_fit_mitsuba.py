@@ -4,13 +4,15 @@ For each Poly Haven map (area-averaged to a small lat-long first):
   1. Mitsuba 3 renders a square photo of a unit ball (path tracer, perspective camera on
      +Z, vertical fov 20 deg, the ball's outline 85 % of the half-height; box filter):
        chrome-hdr   conductor "Cr" (= our "chrome"), linear HDR, the known outline given;
-       mirror-hdr   perfect mirror, linear HDR, the known outline given;
+       mirror-hdr   perfect mirror, linear HDR, the known outline given (not run by
+                    default: with the Fresnel known it matched chrome-hdr to 3 digits
+                    on every metric in the session-2 run; --kinds adds it);
        chrome-ldr   the chrome photo exposed (median ball pixel -> 0.18), clipped at 1,
                     8-bit sRGB; the ball found automatically (detect_sphere), clipped
                     pixels censored (lower bounds).
   2. envmap_jax.fit_probe with its defaults (face size by its own rule; prior weight by
-     the discrepancy principle, or GCV where chi^2 = N cannot be reached; l2 loss for one
-     view). Mitsuba's photos are noise free, so the noise is fit_probe's model error:
+     the discrepancy principle, or the smallest weight where chi^2 = N cannot be reached;
+     l2 loss for one view; the area texel model where the photo holds a bright source). Mitsuba's photos are noise free, so the noise is fit_probe's model error:
      2 % of the local maximum over ~3 texels (envmap_jax.inverse.photo.local_max_noise;
      see its doc for why not 2 % of the pixel itself).
   3. The recovered map against the truth over the texels the posterior std calls
@@ -93,6 +95,7 @@ def run_case(truth, kind: str, photo_size: int, render_size: int, spp: int, loss
     row.update({
         "face_size": rep["model"]["face_size"], "prior_weight": rep["prior_weight"]["value"],
         "prior_weight_rule": rep["prior_weight"]["rule"], "loss": rep["model"]["loss"],
+        "interpolation": rep["model"].get("interpolation"), "interpolation_rule": rep["model"].get("interpolation_rule"),
         "chi2_per_datum": rep["residual"]["chi2_per_datum"], "iterations": rep["solve"]["iterations"],
         "clipped_fraction_ball": rep["model"]["clipped_fraction"], "sphere": rep["sphere"],
         "fit_time_breakdown_s": rep["time_s"],
@@ -162,7 +165,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="256^2 photos of 256x128 maps (else 512^2 of 512x256)")
     ap.add_argument("--out", default=str(ROOT / "notebooks" / "results"))
     ap.add_argument("--maps", default=",".join(MAPS))
-    ap.add_argument("--kinds", default="chrome-hdr,mirror-hdr,chrome-ldr")
+    ap.add_argument("--kinds", default="chrome-hdr,chrome-ldr", help="of chrome-hdr, mirror-hdr, chrome-ldr")
     ap.add_argument("--loss", default="auto", help="fit_probe loss (auto = l2 for one view; huber treats a sun as an outlier)")
     args = ap.parse_args(argv)
     from envmap_jax.inverse import evaluate as E

@@ -171,7 +171,7 @@ def _print_row(row):
     if "error" in row:
         print(f"{row['map']:19s} {row['method']:12s} FAILED: {row['error']}", flush=True)
         return
-    sp, orc = row["spheres"], row["spheres_oracle"]
+    sp = row["spheres"]
     rot = f"{row['rotation_error_deg']:7.3f}" if "rotation_error_deg" in row else f"{'-':>7s}"
     exp_ = f"{row['exposure1_estimate']:6.4f}" if "exposure1_estimate" in row else f"{'-':>6s}"
     power = float(np.mean(row["power_ratio"]))

@@ -28,6 +28,32 @@ def test_operator_matches_lookup_cube(ortho_samples):
     np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-6)
 
 
+def test_area_operator_matches_nearest_lookup_and_keeps_power(ortho_samples):
+    """``interpolation="area"``: each sample sees the texel it falls in (the renderer's
+    nearest lookup), so a pixel is the box-filtered map; a single bright texel (a sun
+    smaller than a texel) reaches exactly the pixels whose samples fall in it, with its
+    own value, where the bilinear model spreads it over the 2 x 2 neighbourhood."""
+    from envmap_jax.maps.cubemap import lookup_cube
+
+    size = 5
+    x = jax.random.uniform(jax.random.PRNGKey(3), (6, size, size, 3)) + 0.1
+    op = probe_operator(ortho_samples, size, "area")
+    a = np.asarray(apply_operator(op, x))
+    near = jnp.mean(ortho_samples.reflectance * lookup_cube(CubeMap(x), ortho_samples.dirs, filter="nearest"), axis=1)
+    np.testing.assert_allclose(a, np.asarray(near), rtol=2e-5, atol=1e-6)
+    sun = np.zeros((6, size, size, 3), np.float32)
+    sun[4, 2, 2] = 1.0  # the texel the ball shows head on (+Z face centre)
+    inside = np.asarray(lookup_cube(CubeMap(jnp.asarray(sun)), ortho_samples.dirs, filter="nearest"))[..., 0]  # (P, K) 0/1
+    refl = np.asarray(ortho_samples.reflectance)[..., 0]
+    hit = np.asarray(apply_operator(op, jnp.asarray(sun)))[:, 0]
+    np.testing.assert_allclose(hit, (refl * inside).mean(axis=1), rtol=1e-5, atol=1e-7)
+    spread = np.asarray(apply_operator(probe_operator(ortho_samples, size), jnp.asarray(sun)))[:, 0]
+    print("pixels reached: area", (hit > 0).sum(), "bilinear", (spread > 0).sum())
+    assert 0 < (hit > 0).sum() < 0.5 * (spread > 0).sum()
+    with pytest.raises(ValueError, match="interpolation"):
+        probe_operator(ortho_samples, size, "cubic")
+
+
 def test_operator_adjoint_dot_product(ortho_samples):
     op = probe_operator(ortho_samples, 4)
     x = jax.random.normal(jax.random.PRNGKey(1), (6, 4, 4, 3))

@@ -861,7 +861,7 @@ def fit_probe(
     ``"bilinear"``, ``"area"`` (box: each texel the mean radiance of its solid angle) or
     ``"auto"``: area where the photo holds a source far brighter than its surroundings
     (brightest unclipped ball pixel over 100 times the median, or any clipped pixel),
-    bilinear otherwise (:func:`_choose_interpolation`). Several views use bilinear.
+    bilinear otherwise (:func:`_choose_interpolation`; with several views, for the joint map).
 
     The photo is box-reduced so the ball radius is at most ``max_radius`` pixels (a rough
     ball: twice what its face needs, :func:`_glossy_radius`). ``model_error``: error
@@ -906,7 +906,7 @@ def fit_probe(
                                 orthographic=orthographic, roughness=roughness, model=model, rotations=rotations,
                                 exposures=exposures, prior_weight=prior_weight, loss=loss, spp=spp, margin=margin,
                                 max_radius=max_radius, pixels_per_texel=pixels_per_texel, model_error=model_error,
-                                uncertainty=uncertainty)
+                                uncertainty=uncertainty, interpolation=interpolation)
     if rotations is not None or exposures is not None:
         raise ValueError("rotations and exposures describe separate views: pass views=True (brackets share one view)")
     if len({ph.linear.shape for ph in loaded}) > 1:
@@ -1062,10 +1062,10 @@ def _per_view(value, n: int, what: str, scalar_len: int | None = None) -> list:
 
 def _fit_views_probe(loaded, ball_obj, t_start, *, size, sphere, fov, orthographic, roughness, model, rotations,
                      exposures, prior_weight, loss, spp, margin, max_radius, pixels_per_texel, model_error,
-                     uncertainty) -> FitResult:
+                     uncertainty, interpolation) -> FitResult:
     """:func:`fit_probe` with ``views=True``: each photo located on its own, then
     :func:`~.multiview.fit_views`; the residual is a list of per-view images."""
-    from .model import ball_samples, render_samples
+    from .model import ball_samples
     from .multiview import fit_views
 
     n = len(loaded)
@@ -1087,14 +1087,22 @@ def _fit_views_probe(loaded, ball_obj, t_start, *, size, sphere, fov, orthograph
     report: dict[str, Any] = {"photos": [ph.source for ph in loaded], "merged_brackets": False, "views": n,
                               "per_view_input": located}
     ball_obj = _resolve_roughness(ball_obj, roughness, works[0], pviews[0], report)
-    margin = 1.0 if margin is None else margin
-    counts = [ball_samples(v, ball_obj.with_roughness(0.0), spp=spp, margin=margin).num_pixels for v in pviews]
+    if margin is None:  # as for one view: a detected outline is known to about a pixel
+        margin = 1.0 if any(isinstance(sp, str) for sp in spheres) else 0.5
+    mirror_px = [ball_samples(v, ball_obj.with_roughness(0.0), spp=spp, margin=margin).pixel for v in pviews]
+    counts = [int(p.shape[0]) for p in mirror_px]
     face, size_auto, size_rule = _face_for(ball_obj, pviews[0], size, spp, margin, pixels_per_texel, sum(counts))
     loss_used = "huber" if loss == "auto" else loss
     exif_t = [ph.exposure_time for ph in loaded]
+    # The texel model from every view's ball pixels, each divided by its median (the
+    # exposures are not known yet).
+    rel = [np.asarray(w.linear).reshape(-1, 3)[np.asarray(p)] for w, p in zip(works, mirror_px)]
+    rel = [r / max(float(np.median(r)), 1e-30) for r in rel]
+    cen = [np.asarray(w.clipped).reshape(-1, 3)[np.asarray(p)] for w, p in zip(works, mirror_px)]
+    interpolation, interp_rule = _choose_interpolation(np.concatenate(rel), np.concatenate(cen), interpolation)
     mv = fit_views(pviews, works, ball_obj, rotations=rotations, exposures=exposures, size=face,
                    coarse_size=min(8, face), prior_weight=prior_weight, loss=loss_used, model_error=model_error,
-                   spp=spp, margin=margin, uncertainty=uncertainty)
+                   spp=spp, margin=margin, uncertainty=uncertainty, interpolation=interpolation)
     t_fit = time.perf_counter()
     resid_imgs, model_all, lin_all, sig_all, cen_all = [], [], [], [], []
     for i, (w, v) in enumerate(zip(works, pviews)):
@@ -1102,7 +1110,7 @@ def _fit_views_probe(loaded, ball_obj, t_start, *, size, sphere, fov, orthograph
                      np.asarray(mv.rotations[i], np.float64))
         smp = ball_samples(vr, ball_obj, spp=spp, margin=margin, face_size=face)
         d = probe_data(w, smp, model_error=model_error, window=texel_window(v.circle.r, face))
-        m = np.asarray(render_samples(mv.map, smp)) * mv.exposures[i]
+        m = np.asarray(apply_operator(probe_operator(smp, face, interpolation), mv.map.faces)) * mv.exposures[i]
         lin = np.asarray(d.value)
         img = np.full((w.height * w.width, 3), np.nan, np.float32)
         img[np.asarray(smp.pixel)] = m - lin
@@ -1114,6 +1122,7 @@ def _fit_views_probe(loaded, ball_obj, t_start, *, size, sphere, fov, orthograph
                        "map": "cube", "face_size": face, "face_size_auto": size_auto,
                        "size_rule": size_rule + " (ball pixels of every view together)", "ball_pixels": counts,
                        "loss": loss_used + (" (auto: several views)" if loss == "auto" else ""), "prior": "relative",
+                       "interpolation": interpolation, "interpolation_rule": interp_rule + " (the joint map)",
                        "frame": "view 0's camera frame"}
     report["views_fit"] = mv.report
     report["rotations"] = [np.asarray(r).tolist() for r in mv.rotations]

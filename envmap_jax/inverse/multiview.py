@@ -825,14 +825,15 @@ def coarsen_reference(ref: ReferenceMap) -> ReferenceMap:
 # Map solves
 
 
-def _solve_map(parts, size, *, prior_weight, loss, uncertainty: bool):
-    """Map of face ``size`` from ProbeData ``parts`` (:func:`~.fit.fit_map`), its
-    posterior std (or None) and the problem."""
+def _solve_map(parts, size, *, prior_weight, loss, uncertainty: bool, interpolation: str = "bilinear"):
+    """Map of face ``size`` from ProbeData ``parts`` (:func:`~.fit.fit_map`; texel model
+    ``interpolation``, :func:`~.model.probe_operator`), its posterior std (or None) and
+    the problem."""
     from .fit import concat_data, fit_map, make_problem
     from .uncertainty import posterior_std
 
     data = parts[0] if len(parts) == 1 else concat_data(parts)
-    prob = make_problem(data, int(size))
+    prob = make_problem(data, int(size), interpolation)
     fit = fit_map(prob, prior_weight=prior_weight, loss=loss)
     # fit.problem: the problem with the relative prior's edge weights the solve used.
     std = posterior_std(fit.problem, fit.cube, fit.prior_weight, loss=loss)[0] if uncertainty else None
@@ -944,6 +945,7 @@ def fit_views(
     mask_blind_spots: bool = True,
     observed_threshold: float = 0.1,
     uncertainty: bool = True,
+    interpolation: str = "bilinear",
 ) -> MultiViewFit:
     """One environment map from several photos of one ball (module doc).
 
@@ -974,7 +976,9 @@ def fit_views(
     photographer) left out of the rotation solves, and, with ``mask_blind_spots``, out of
     the map solves wherever another view sees it cleanly (:func:`blind_spot_covered`).
     ``min_overlap``: least fraction of a view's pixels that must fall on directions the
-    reference determines.
+    reference determines. ``interpolation``: texel model of the joint map
+    (:func:`~.model.probe_operator`; the references and the rotation solves, which
+    differentiate through the lookup, stay bilinear).
 
     Raises :class:`~envmap_jax.errors.PhotoError` (counts or sizes do not match),
     :class:`~envmap_jax.errors.CameraError` (a rotation that is not one),
@@ -996,6 +1000,7 @@ def fit_views(
         "views": n, "estimate": estimate, "face_size": int(size), "coarse_size": int(coarse_size),
         "polish_size": polish_size, "loss": loss,
         "rotation_loss": rotation_loss, "photos": [p.source for p in photos], "blind_spot_deg": blind_spot_deg,
+        "interpolation": interpolation,
         "given": {"rotations": known_rot, "exposures": known_exp},
     }
     per_view: list[dict] = [{"rotation_source": "given" if known_rot[i] else "estimated",
@@ -1108,7 +1113,8 @@ def fit_views(
     parts = [_map_data(cam[i], views[i], photos[i], rots[i], exps[i], i, model_error=model_error, face=size,
                        drop_blind_spot=masked(i, range(n))) for i in range(n)]
     report["blind_spots_masked"] = [masked(i, range(n)) is not None for i in range(n)]
-    fit, std, prob = _solve_map(parts, size, prior_weight=prior_weight, loss=loss, uncertainty=uncertainty)
+    fit, std, prob = _solve_map(parts, size, prior_weight=prior_weight, loss=loss, uncertainty=uncertainty,
+                                interpolation=interpolation)
     timing["joint"] = time.perf_counter() - t0
     residuals = _per_view_residuals(prob, fit.cube, parts)
     for i in range(n):
