@@ -16,9 +16,14 @@
 #
 # With the ball's geometry and reflectance known, every pixel of its photo is *linear* in the map:
 #
-# $$y_p = \frac1K \sum_k F(\cos_k)\, L(r_k) + \text{noise}, \qquad L(r) = \text{bilinear cube lookup}$$
+# $$y_p = \frac1K \sum_k F(\cos_k)\, L(r_k) + \text{noise}, \qquad L(r) = \text{cube lookup}$$
 #
 # over `K` sub-pixel samples with mirror direction `r_k` and the chrome Fresnel factor `F`.
+# The lookup is bilinear for smooth scenes; where the photo holds a bright source (a peak
+# over 100× the median, or clipped pixels) it is the texel the sample falls in, so each
+# texel is the mean radiance of its solid angle and a sun smaller than a texel keeps its
+# power (under the bilinear model the fit must build a broad 2 × 2 peak as bright as the
+# sun's pixels, which holds too much power: 1.3× on a Mitsuba photo of rooitou_park).
 # `fit_probe` finds cube texels `x ≥ 0` minimising a whitened data term (least squares for
 # one view; Huber for several, where the photographer is an outlier)
 # `Σ_p ρ((A x − y)_p / σ_p)` plus a smoothness prior `λ Σ_edges ((x_i − x_j)/s)²` on the

@@ -985,9 +985,8 @@ def fit_probe(
         report["solve"] = {"iterations": pf.steps, "converged": pf.converged}
         t_fit = time.perf_counter()
         method = "none: not computed for model='sh'"
-        if not pf.converged:
-            raise ConvergenceError(f"the parametric fit (order {pf.order}, {pf.num_lights} lights) did not converge "
-                                   f"in {pf.steps} steps (chi2/N {pf.chi2 / max(lin.size, 1):.3g})")
+        # Non-finite fits raise in fit_parametric / select_parametric; a fit that used up
+        # its LM steps is reported (solve.converged), as for the cube model.
     else:
         interpolation, rule = _choose_interpolation(lin, cen, interpolation)
         report["model"].update(interpolation=interpolation, interpolation_rule=rule)
