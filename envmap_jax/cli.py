@@ -357,7 +357,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--model-error", type=float, default=0.02,
                    help="model error relative to the local maximum, added to the noise (default 0.02)")
     s.add_argument("--loss", default="auto", choices=["auto", "l2", "huber", "cauchy"],
-                   help="data loss (auto: l2 for one view, huber for several)")
+                   help="data loss (auto: l2; a robust loss drops a sun's energy, and several views' photographers are masked)")
     s.add_argument("--prior-weight", default="auto", metavar="W",
                    help="smoothness weight: auto (discrepancy principle; the smallest weight where it cannot be met), discrepancy, gcv, misfit, or a number")
     s.add_argument("--progress", action="store_true", help="print the solver's progress")

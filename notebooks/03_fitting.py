@@ -24,8 +24,8 @@
 # texel is the mean radiance of its solid angle and a sun smaller than a texel keeps its
 # power (under the bilinear model the fit must build a broad 2 × 2 peak as bright as the
 # sun's pixels, which holds too much power: 1.3× on a Mitsuba photo of rooitou_park).
-# `fit_probe` finds cube texels `x ≥ 0` minimising a whitened data term (least squares for
-# one view; Huber for several, where the photographer is an outlier)
+# `fit_probe` finds cube texels `x ≥ 0` minimising a whitened data term (least squares: a
+# robust loss would drop a sun's energy; with several views each photographer is masked)
 # `Σ_p ρ((A x − y)_p / σ_p)` plus a smoothness prior `λ Σ_edges ((x_i − x_j)/s)²` on the
 # seam-aware 4-neighbour graph of the cube (which fills directions nobody saw by harmonic
 # interpolation). Clipped pixels only say `y_p ≤ (A x)_p` and enter as one-sided residuals

@@ -15,9 +15,10 @@ For each Poly Haven map (area-averaged to a ``size / 2`` x ``size`` lat-long fir
      face ``--face``, model error 0.02, every other setting its default):
        single       photo 0 alone (l2 loss, auto prior weight);
        two-known    both photos, ``views=True``, ``rotations=[None, Q^T]`` (photo 1's
-                    exposure still estimated; Huber loss, as fit_probe picks for views);
+                    exposure still estimated; fit_probe's default loss, l2);
        two-est      both photos, ``views=True``, rotation and exposure estimated;
-       two-known-l2 as two-known with ``loss="l2"`` (the single view's loss).
+       two-known-huber  as two-known with ``loss="huber"`` (the default for several
+                    views until session 3: it drops a sun's energy).
      Each map is in view 0's frame, i.e. the truth's frame.
   3. ``evaluate_fit`` against the truth: over the observed texels (posterior std), PSNR
      after a log-space exposure scale and log-RMSE; power ratio over the whole sphere;
@@ -53,11 +54,10 @@ MODEL_ERROR = 0.02
 # Photo 1's turn of the map in the world (degrees): yaw about +Y, then pitch about +X,
 # then roll about +Z (the turn of tests/test_multiview.py's Mitsuba test).
 TURN_DEG = (90.0, 7.0, -5.0)
-# "two-known-l2": the known-rotation fit with fit_probe's single-view loss (l2) instead of
-# the Huber loss it picks for several views: separates what the second view buys from
-# what the change of loss costs (a robust loss treats a sun finer than a texel as an
-# outlier; fit_probe's docstring).
-METHODS = ("single", "two-known", "two-est", "two-known-l2")
+# "two-known-huber": the known-rotation fit with a Huber loss instead of fit_probe's l2:
+# what a robust loss costs where a sun is finer than a texel (it treats it as an outlier;
+# fit_probe's docstring).
+METHODS = ("single", "two-known", "two-est", "two-known-huber")
 
 
 def load_truth(name: str, height: int) -> np.ndarray:
@@ -137,7 +137,7 @@ def run_method(method, photos, circle, rotation1, face, truth, camera, render_wi
             fit = fit_probe(photos[0], sphere=circle, **common)
         else:
             rots = None if method == "two-est" else [None, rotation1.T]
-            loss = "l2" if method.endswith("-l2") else "auto"
+            loss = "huber" if method.endswith("-huber") else "auto"
             fit = fit_probe(list(photos), views=True, rotations=rots, sphere=[circle, circle], loss=loss, **common)
     except Exception as exc:  # noqa: BLE001 -- reported verbatim, not worked around
         row["error"] = f"{type(exc).__name__}: {exc}"
@@ -202,7 +202,7 @@ def figure(path, rows, targets):
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6))
     width = 0.16
     x = np.arange(len(maps))
-    colours = {"single": "tab:blue", "two-known": "tab:green", "two-est": "tab:orange", "two-known-l2": "tab:purple",
+    colours = {"single": "tab:blue", "two-known": "tab:green", "two-est": "tab:orange", "two-known-huber": "tab:purple",
                "oracle": "0.6"}
     for ax, (title, get, target, log) in zip(axes, panels):
         series = [m for m in METHODS if any(k[1] == m for k in ok)] + ([] if get is None else ["oracle"])

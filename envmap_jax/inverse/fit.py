@@ -868,11 +868,12 @@ def fit_probe(
     relative to the local maximum added in quadrature to the noise (:func:`probe_data`;
     default 0.02: a cube of finite resolution misplaces detail finer than a texel, and
     real balls are not ideal spheres). ``loss``: ``"l2"``, ``"huber"``, ``"cauchy"`` or
-    ``"auto"``: l2 for one view (nothing in it contradicts itself, and a robust loss
-    would treat a sun finer than a texel as an outlier and drop its energy: measured power
-    ratio 0.3 against 1.25 with l2 on rooitou_park), Huber for several views (where the
-    photographer and the stand, seen in different directions in each view, are the
-    outliers). ``prior_weight``: see :func:`fit_map`. ``rotation``: (3, 3) camera-to-map
+    ``"auto"`` = l2: a robust loss treats a sun finer than a texel as an outlier and drops
+    its energy (measured on rooitou_park, one view: power ratio 0.3 against 1.25 with l2;
+    two Mitsuba views, 256^2, face 32: diffuse re-render error 1.19 degrees with Huber,
+    0.31 with l2), and the one outlier of several views, each camera and photographer at
+    its own ball centre, is left out by the blind-spot masking of
+    :func:`~.multiview.fit_views` instead. ``prior_weight``: see :func:`fit_map`. ``rotation``: (3, 3) camera-to-map
     rotation of a single view.
 
     Raises :class:`PhotoError`, :class:`~envmap_jax.errors.SphereNotFoundError`,
@@ -967,7 +968,7 @@ def fit_probe(
                                 "model_error_rule": f"relative to the local maximum over {window}x{window} pixels (3 texels)"}
     if loss == "auto":
         loss = "l2"
-        report["model"]["loss"] = "l2 (auto: one view)"
+        report["model"]["loss"] = "l2 (auto)"
     t_prep = time.perf_counter()
     std, method = (None, None)
     if model == "sh":
@@ -1091,7 +1092,7 @@ def _fit_views_probe(loaded, ball_obj, t_start, *, size, sphere, fov, orthograph
     mirror_px = [ball_samples(v, ball_obj.with_roughness(0.0), spp=spp, margin=margin).pixel for v in pviews]
     counts = [int(p.shape[0]) for p in mirror_px]
     face, size_auto, size_rule = _face_for(ball_obj, pviews[0], size, spp, margin, pixels_per_texel, sum(counts))
-    loss_used = "huber" if loss == "auto" else loss
+    loss_used = "l2" if loss == "auto" else loss
     exif_t = [ph.exposure_time for ph in loaded]
     # The texel model from every view's ball pixels, each divided by its median (the
     # exposures are not known yet).
@@ -1120,7 +1121,7 @@ def _fit_views_probe(loaded, ball_obj, t_start, *, size, sphere, fov, orthograph
                        "ball_roughness": ball_obj.roughness, "tint": [float(t) for t in np.asarray(ball_obj.tint)],
                        "map": "cube", "face_size": face, "face_size_auto": size_auto,
                        "size_rule": size_rule + " (ball pixels of every view together)", "ball_pixels": counts,
-                       "loss": loss_used + (" (auto: several views)" if loss == "auto" else ""), "prior": "relative",
+                       "loss": loss_used + (" (auto)" if loss == "auto" else ""), "prior": "relative",
                        "interpolation": interpolation, "interpolation_rule": interp_rule + " (the joint map)",
                        "frame": "view 0's camera frame"}
     report["views_fit"] = mv.report
