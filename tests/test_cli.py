@@ -154,7 +154,6 @@ def test_render_and_irradiance_commands(sky, tmp_path):
 
 def test_fit_command_on_a_rendered_photo(tmp_path):
     """`fit` on an 8-bit photo of a chrome ball made from the analytic sky (no inverse crime)."""
-    from envmap_jax.inverse.fit import _encode_srgb
     from envmap_jax.inverse.model import ProbeView, SphereCircle, parse_ball, sample_geometry
     from envmap_jax.maps.procedural import default_sky, sky_radiance
     from envmap_jax.io import write_image

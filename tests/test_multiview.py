@@ -22,7 +22,7 @@ from envmap_jax.inverse import evaluate as E
 from envmap_jax.inverse import multiview as MV
 from envmap_jax.inverse.model import ProbeView, SphereCircle, parse_ball, render_samples, sample_geometry
 from envmap_jax.inverse.photo import Photo, photo_from_array
-from envmap_jax.maps.cubemap import CubeMap, texel_directions
+from envmap_jax.maps.cubemap import texel_directions
 from envmap_jax.maps.procedural import DiscLight, ProceduralSky, default_sky, procedural_sky, sky_radiance
 from envmap_jax.maps.sphere import rotation_matrix
 

@@ -1153,7 +1153,7 @@ def demo_fit(size: int = 256, face: int = 16, noise: float = 0.01, seed: int = 0
     import jax.numpy as jnp
 
     from ..maps.procedural import default_sky, procedural_sky, sky_radiance
-    from .model import ProbeView, SphereCircle, parse_ball, sample_geometry, sphere_centre
+    from .model import ProbeView, SphereCircle, parse_ball, sample_geometry
     from .photo import photo_from_array
 
     t0 = time.perf_counter()

@@ -298,7 +298,6 @@ def sample_geometry(view: ProbeView, x: Float[Array, "..."], y: Float[Array, "..
     """
     x = jnp.asarray(x, jnp.float32)
     y = jnp.asarray(y, jnp.float32)
-    c = view.circle
     if view.orthographic:
         a, b, rho2 = orthographic_ab(view, x, y)
         hit = rho2 <= 1.0
