@@ -8,6 +8,7 @@ import pytest
 
 from envmap_jax.errors import ConvergenceError, PhotoError
 from envmap_jax.maps.cubemap import texel_directions
+from envmap_jax.lighting.irradiance import irradiance
 from envmap_jax.maps.procedural import procedural_sky
 from envmap_jax.inverse import fit as F
 from envmap_jax.inverse.model import ProbeView, SphereCircle, ball_samples, parse_ball, render_samples
@@ -159,16 +160,22 @@ def _analytic_photo(sky, w, fov, **kw):
 
 def test_fit_probe_sh_and_lights_finds_the_sun():
     """``model="sh"``: a smooth sky (SH order 2) and a sun of 2 degrees radius, 1000 times
-    the sky (the photo point-samples the analytic sky, 16 samples per pixel, so a sun
-    much smaller than a pixel would be hit or missed by chance); one light. It sits on
-    the sun and holds its power."""
+    the sky; one light. The photo integrates the analytic sky over each pixel with 16 x 16
+    samples: at 4 x 4 (the generator's default) the sun's few pixels are aliased, and
+    its power is then not determined by the data. It sits on
+    the sun, and the whole model (SH + light) casts the sky's irradiance.
+
+    The split of the sun's power between the lobe and the order-2 SH is not determined by
+    the data: two fits that both reach chi^2/N = 1.00 put 0.944 (Intel) and 0.868 (AMD) of
+    it in the lobe. What the photo does determine is the light the scene casts, so that is
+    what is asserted: the irradiance of the fitted model against the analytic sky's."""
     from envmap_jax.maps.procedural import DiscLight, ProceduralSky
 
     radius_deg = 2.0
     sun = DiscLight(np.array([0.41, 0.57, 0.71]) / np.linalg.norm([0.41, 0.57, 0.71]), radius_deg,
                     np.array([1000.0, 950.0, 850.0]))
     sky = ProceduralSky(np.array([0.3, 0.5, 1.0]), np.array([1.0, 1.05, 1.1]), np.array([0.9, 0.95, 1.0]), (sun,))
-    photo, view = _analytic_photo(sky, 64, 20.0)
+    photo, view = _analytic_photo(sky, 64, 20.0, supersample=16)
     res = F.fit_probe(photo, sphere=tuple(view.circle), fov=20.0, model="sh", sh_order=2, num_lights=1)
     rep = res.report
     chosen = rep["model"]["parametric"]["chosen"]
@@ -178,9 +185,18 @@ def test_fit_probe_sh_and_lights_finds_the_sun():
     ang = np.degrees(np.arccos(np.clip(np.dot(best["direction"], sun.direction), -1, 1)))
     true_power = np.asarray(sun.radiance) * 2 * np.pi * (1 - np.cos(np.radians(radius_deg)))
     ratio = np.asarray(best["power"]) / true_power
-    print("sun: angle", ang, "power ratio", ratio, "lights", chosen["num_lights"], "chi2/N", rep["residual"]["chi2_per_datum"])
+    # Normals toward the sun, the axes the ball sees (+Z faces the camera) and two between.
+    normals = np.array([sun.direction, [0, 0, 1], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0],
+                        [0.6, 0.0, 0.8], [-0.48, 0.6, 0.64]])
+    truth = procedural_sky(64, sky=sky, supersample=8)
+    e_fit = np.asarray(irradiance(res.map, jnp.asarray(normals, jnp.float32), method="exact"), np.float64)
+    e_true = np.asarray(irradiance(truth, jnp.asarray(normals, jnp.float32), method="exact"), np.float64)
+    rel = np.abs(e_fit / e_true - 1)
+    print("sun: angle", ang, "lobe power ratio", ratio, "irradiance rel. error", rel.max(axis=1),
+          "chi2/N", rep["residual"]["chi2_per_datum"])
     assert ang < 1.5  # measured 0.88 degrees (a Gaussian lobe fitted to a disc)
-    assert np.all(np.abs(ratio - 1) < 0.1)  # measured 0.944
+    assert np.all(np.abs(ratio - 1) < 0.05)  # measured 1.007 (AMD EPYC)
+    assert rel.max() < 0.03  # measured 0.017 (AMD EPYC)
     assert res.map.size == rep["model"]["face_size"] >= 8 and np.isfinite(np.asarray(res.map.faces)).all()
     with pytest.raises(Exception, match="smooth balls"):
         F.fit_probe(photo, sphere=tuple(view.circle), fov=20.0, model="sh", ball="chrome:0.3")
