@@ -50,7 +50,9 @@ Layout detection (``layout="auto"``): the EXR ``envmap`` attribute first (``latl
 cross-v; square images need an explicit ``layout``.
 
 Bad input raises the typed exceptions of ``envmap_jax.errors`` with one sentence:
-``ImageReadError`` (missing, unreadable, corrupt, truncated, unknown extension),
+``ImageReadError`` (missing, unreadable, corrupt, truncated, unknown extension, not a
+regular file: a FIFO is refused rather than read), ``LimitError`` (a header whose pixels
+would need more than :func:`memory_limit`, checked before they are read),
 ``ChannelError`` (2 channels; >4 channels without R, G, B names), ``LayoutError``
 (aspect ratio of no layout, faces not square), ``NonFiniteError`` (NaN/Inf pixels, unless
 ``nonfinite="replace"``), ``ImageWriteError`` (unwritable folder, output equal to a
@@ -78,8 +80,10 @@ from .errors import (
     ImageReadError,
     ImageWriteError,
     LayoutError,
+    LimitError,
     NonFiniteError,
     ShapeError,
+    Suggestion,
 )
 from .maps.convert import convert, latlong_from_convention, latlong_to_convention
 from .maps.cubemap import CubeMap, face_st_to_dir
@@ -109,7 +113,7 @@ _LAYOUT_RATIOS = (
     "strip 6:1",
     "cross-h 4:3",
     "cross-v 3:4",
-    "mirrorball or angular 1:1 (pass layout=)",
+    "mirrorball or angular 1:1 (only when named)",
     "faces (a path holding '{face}')",
 )
 _HALF_MAX = 65504.0
@@ -153,6 +157,77 @@ def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
     return np.where(
         x <= 0.0031308, 12.92 * x, 1.055 * np.maximum(x, 0.0031308) ** (1.0 / 2.4) - 0.055
     ).astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------
+# Resource limits
+
+MEMORY_LIMIT_ENV = "ENVMAP_JAX_MAX_MEMORY"
+_BYTE_UNITS = {"": 1, "B": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
+
+
+def parse_bytes(text: str) -> int | None:
+    """``"8G"``, ``"512M"``, ``"1.5T"``, ``"4e9"`` -> bytes (binary units, an optional
+    trailing ``B`` or ``iB``); ``"none"`` -> None (no limit). Raises ``ValueError``."""
+    t = str(text).strip().upper()
+    if t in ("NONE", "OFF", "UNLIMITED"):
+        return None
+    for suffix in ("IB", "B"):
+        if t.endswith(suffix) and len(t) > len(suffix) and t[-len(suffix) - 1] in "KMGT":
+            t = t[: -len(suffix)]
+            break
+    unit = t[-1:] if t[-1:] in "KMGT" else ""
+    try:
+        value = float(t[: len(t) - len(unit)])
+    except ValueError:
+        raise ValueError(f"not a size in bytes: {text!r} (examples: 8G, 512M, 4e9, none)") from None
+    if not math.isfinite(value) or value <= 0:
+        raise ValueError(f"not a size in bytes: {text!r} (a positive number, or none)")
+    return int(value * _BYTE_UNITS[unit])
+
+
+def physical_memory() -> int | None:
+    """Bytes of physical memory (None where the system does not say)."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def memory_limit() -> int | None:
+    """The most memory one request may need, in bytes (None: no limit).
+
+    ``$ENVMAP_JAX_MAX_MEMORY`` when set (``8G``, ``512M``, ``4e9`` or ``none``), else half
+    the physical memory (8 GiB where that is unknown). Requests are refused *before*
+    anything is allocated, from an estimate of what they need (:func:`check_memory`).
+    """
+    text = os.environ.get(MEMORY_LIMIT_ENV)
+    if text is not None and text.strip():
+        try:
+            return parse_bytes(text)
+        except ValueError as e:
+            raise LimitError(f"${MEMORY_LIMIT_ENV}: {e}") from None
+    phys = physical_memory()
+    return phys // 2 if phys else 8 << 30
+
+
+def format_bytes(n: float) -> str:
+    """``1536 -> "1.5 KiB"``."""
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if abs(n) < 1024 or unit == "PiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.3g} {unit}"
+        n /= 1024
+    raise AssertionError
+
+
+def check_memory(what: str, nbytes: float) -> None:
+    """Raise ``LimitError`` if ``what`` needs more than :func:`memory_limit` bytes."""
+    limit = memory_limit()
+    if limit is not None and nbytes > limit:
+        raise LimitError(
+            f"{what} needs about {format_bytes(nbytes)}, over the memory limit of {format_bytes(limit)} "
+            f"(set ${MEMORY_LIMIT_ENV}, e.g. {MEMORY_LIMIT_ENV}=64G, to raise it)"
+        )
 
 
 # --------------------------------------------------------------------------------------
@@ -205,7 +280,9 @@ def replace_nonfinite(image: np.ndarray) -> np.ndarray:
     return np.nan_to_num(x, nan=0.0, posinf=hi, neginf=lo)
 
 
-def _handle_nonfinite(image: np.ndarray, nonfinite: str, what: str) -> np.ndarray:
+def handle_nonfinite(image: np.ndarray, nonfinite: str, what: str) -> np.ndarray:
+    """``image`` if it is finite; else ``NonFiniteError`` (``nonfinite="error"``, naming
+    ``what`` and the count) or :func:`replace_nonfinite` of it (``"replace"``)."""
     if nonfinite not in ("error", "replace"):
         raise ValueError(f"nonfinite must be 'error' or 'replace', not {nonfinite!r}")
     n = count_nonfinite(image)
@@ -213,10 +290,14 @@ def _handle_nonfinite(image: np.ndarray, nonfinite: str, what: str) -> np.ndarra
         return image
     if nonfinite == "error":
         raise NonFiniteError(
-            f"{what} holds {n} NaN/Inf value(s); pass nonfinite='replace' to replace NaN by 0 "
-            "and +-Inf by the largest/smallest finite value"
+            f"{what} holds {n} NaN/Inf value(s)",
+            suggest=Suggestion("nonfinite", ("replace",),
+                               "to replace NaN by 0 and +-Inf by the largest/smallest finite value"),
         )
     return replace_nonfinite(image)
+
+
+_handle_nonfinite = handle_nonfinite
 
 
 # --------------------------------------------------------------------------------------
@@ -281,6 +362,35 @@ def _to_rgb(pixels: np.ndarray, names: tuple[str, ...], path: str, notes: list[s
 # Reading images
 
 
+def _check_readable(path: str, fmt_name: str) -> None:
+    if not os.path.exists(path):
+        raise ImageReadError(f"cannot read {path!r}: no such file")
+    if os.path.isdir(path):
+        raise ImageReadError(f"cannot read {path!r}: it is a folder, not an image file")
+    if not os.path.isfile(path):
+        # A FIFO, socket or device would block the reader or never end.
+        raise ImageReadError(f"cannot read {path!r}: not a regular file (a pipe, socket or device)")
+
+
+def read_header(path) -> tuple[int, int, int]:
+    """(width, height, channels) of an image file from its header, without its pixels
+    (for estimating what a request needs before it is made). Errors as :func:`read_image`."""
+    path = os.fspath(path)
+    fmt_name = _format_of(path, ImageReadError)
+    _check_readable(path, fmt_name)
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        reason = _reason(oiio.geterror())
+        _clear_oiio_errors()
+        raise ImageReadError(f"cannot read {path!r} as {fmt_name}: {reason}")
+    try:
+        spec = inp.spec()
+        return int(spec.width), int(spec.height), int(spec.nchannels)
+    finally:
+        inp.close()
+        _clear_oiio_errors()
+
+
 def read_image(
     path, *, subimage: int = 0, miplevel: int = 0, linearize: str = "auto"
 ) -> tuple[np.ndarray, dict]:
@@ -306,10 +416,7 @@ def read_image(
     if linearize not in ("auto", "srgb", "none"):
         raise ValueError(f"linearize must be 'auto', 'srgb' or 'none', not {linearize!r}")
     fmt_name = _format_of(path, ImageReadError)
-    if not os.path.exists(path):
-        raise ImageReadError(f"cannot read {path!r}: no such file")
-    if os.path.isdir(path):
-        raise ImageReadError(f"cannot read {path!r}: it is a folder, not an image file")
+    _check_readable(path, fmt_name)
     inp = oiio.ImageInput.open(path)
     if inp is None:
         reason = _reason(oiio.geterror())
@@ -321,6 +428,13 @@ def read_image(
         spec = inp.spec()
         if spec.deep or spec.depth > 1:
             raise ImageReadError(f"cannot read {path!r}: deep or volume images are not supported")
+        if spec.width < 1 or spec.height < 1 or spec.nchannels < 1:
+            raise ImageReadError(f"cannot read {path!r}: its header gives an empty image "
+                                 f"({spec.width} x {spec.height}, {spec.nchannels} channels)")
+        # The float pixels as read, their R, G, B copy and one working copy, before reading
+        # a header's claim (a corrupt or hostile header can claim any size).
+        check_memory(f"reading {path!r} ({spec.width} x {spec.height}, {spec.nchannels} channels)",
+                     4 * int(spec.width) * int(spec.height) * (int(spec.nchannels) + 6))
         pixels = inp.read_image(subimage, miplevel, 0, spec.nchannels, oiio.FLOAT)
         if pixels is None or inp.has_error:
             reason = _reason(inp.geterror())
@@ -715,8 +829,8 @@ def detect_layout(width: int, height: int, envmap: str | None = None) -> str:
         return "cross-v"
     if w == h:
         raise LayoutError(
-            f"a square {w} x {h} image may be a mirror ball or an angular map: pass "
-            "layout='mirrorball' or layout='angular'"
+            f"a square {w} x {h} image may be a mirror ball or an angular map",
+            suggest=Suggestion("layout", ("mirrorball", "angular")),
         )
     raise LayoutError(
         f"a {w} x {h} (W x H) image fits no environment-map layout; supported: "

@@ -6,7 +6,7 @@ import json
 import math
 import os
 
-from ._common import UsageError, check_distinct, floats, write_text_atomic
+from ._common import OutputGroup, UsageError, check_memory, estimate_fit_bytes, finite_float, floats
 
 
 def _fit_side_paths(out: str, views: int = 1) -> tuple[str, list[str]]:
@@ -62,8 +62,10 @@ def cmd_fit(args) -> int:
 
     n_views = len(args.photos) if args.views else 1
     std_path, resid_paths = _fit_side_paths(args.out, n_views)
-    outs = [args.out, std_path, *resid_paths] + ([args.report] if args.report else [])
-    check_distinct(list(args.photos), outs)
+    # Every output (derived ones included) checked before any work, written as one group.
+    group = OutputGroup(list(args.photos), [args.out, std_path, *resid_paths], texts=[args.report])
+    if args.fov is not None and not (0.0 < args.fov < 180.0):
+        raise UsageError(f"--fov must be in (0, 180) degrees, got {args.fov:g}")
     if args.rotations and not args.views:
         raise UsageError("--rotations describes separate views: add --views")
     if args.sphere == "auto":
@@ -84,6 +86,7 @@ def cmd_fit(args) -> int:
             raise UsageError(f"--size must be a positive integer or 'auto', got {args.size!r}") from None
         if size < 1:
             raise UsageError(f"--size must be a positive integer or 'auto', got {args.size!r}")
+        check_memory(f"fit at --size {size}", estimate_fit_bytes(size))
     photos = args.photos[0] if len(args.photos) == 1 else list(args.photos)
     prior_weight = args.prior_weight
     if prior_weight not in ("auto", "discrepancy", "gcv", "misfit"):
@@ -106,18 +109,22 @@ def cmd_fit(args) -> int:
                        ball=args.ball, model_error=args.model_error, progress=args.progress, loss=args.loss,
                        prior_weight=prior_weight, roughness=roughness, model=args.model, sh_order=sh_order,
                        num_lights=lights, views=args.views, rotations=rotations)
-    write_envmap(args.out, result.map, protect=args.photos)
-    written = {"map": args.out}
-    if result.uncertainty is not None:
-        write_envmap(std_path, result.uncertainty, protect=args.photos)
-        written["uncertainty"] = std_path
-    residuals = result.residual if isinstance(result.residual, list) else [result.residual]
-    for path, img in zip(resid_paths, residuals):
-        write_image(path, np.nan_to_num(np.asarray(img), nan=0.0), protect=args.photos)
-    written["residual"] = resid_paths if args.views else resid_paths[0]
-    report = dict(result.report, outputs=written)
-    if args.report:
-        write_text_atomic(args.report, json.dumps(report, indent=2, default=str))
+    with group:
+        write_envmap(group.temp(args.out), result.map, protect=args.photos)
+        written = {"map": args.out}
+        if result.uncertainty is not None:
+            write_envmap(group.temp(std_path), result.uncertainty, protect=args.photos)
+            written["uncertainty"] = std_path
+        else:
+            group.drop(std_path)
+        residuals = result.residual if isinstance(result.residual, list) else [result.residual]
+        for path, img in zip(resid_paths, residuals):
+            write_image(group.temp(path), np.nan_to_num(np.asarray(img), nan=0.0), protect=args.photos)
+        written["residual"] = resid_paths if args.views else resid_paths[0]
+        report = dict(result.report, outputs=written)
+        if args.report:
+            group.write_text(args.report, json.dumps(report, indent=2, default=str))
+        group.commit()
     sph = report.get("sphere", {})
     extra = "" if result.uncertainty is not None else f" (no uncertainty map: {report['uncertainty']['method']})"
     print(f"wrote {args.out} (face {result.map.size}), "
@@ -133,7 +140,7 @@ def add_fit_parser(sub) -> None:
     s.add_argument("--size", default="auto")
     s.add_argument("--sphere", default="auto", metavar="CX,CY,R")
     g = s.add_mutually_exclusive_group()
-    g.add_argument("--fov", type=float, default=None, help="the photo's vertical field of view in degrees (default: from EXIF, else orthographic)")
+    g.add_argument("--fov", type=finite_float, default=None, help="the photo's vertical field of view in degrees (default: from EXIF, else orthographic)")
     g.add_argument("--orthographic", action="store_true")
     s.add_argument("--ball", default="chrome",
                    help="chrome (default), mirror, another conductor, NAME*SCALE, or a rough ball: chrome:0.3, ggx:0.2")
@@ -149,7 +156,7 @@ def add_fit_parser(sub) -> None:
     s.add_argument("--rotations", default=None, metavar="F.json",
                    help="with --views: JSON list, per view a 3x3 camera-to-map rotation or null (estimated)")
     s.add_argument("--report", default=None, metavar="F", help="JSON report of the fit")
-    s.add_argument("--model-error", type=float, default=0.02,
+    s.add_argument("--model-error", type=finite_float, default=0.02,
                    help="model error relative to the local maximum, added to the noise (default 0.02)")
     s.add_argument("--loss", default="auto", choices=["auto", "l2", "huber", "cauchy"],
                    help="data loss (auto: l2; a robust loss drops a sun's energy, and several views' photographers are masked)")

@@ -15,45 +15,167 @@
                then .residual.viewI.exr per view and CX,CY,R;CX,CY,R;... per view)
     envmap-jax demo [--out DIR]
 
-Every command exits with status 2 and one line on stderr for bad input, never writes a
-partial output file (outputs are written to a temporary name, then renamed) and never
-overwrites an input.
+Every command exits with status 2 and one line on stderr for bad input (usage errors
+included), checked before any work: numbers (finite, in range), output paths (distinct,
+not an input, in a writable folder) and resource limits (``$ENVMAP_JAX_MAX_MEMORY``,
+``$ENVMAP_JAX_MAX_SH_ORDER``; see ``_common``). A command's outputs are written under
+temporary names and renamed together at the end: all of them or none, never a partial
+file, never an overwritten input. INT, TERM and HUP remove the temporaries and exit with
+128 + the signal number; ``kill -9`` cannot be caught: it may leave hidden
+``.NAME.*.partial.EXT`` files, but never a partial file under an output's name.
+Warnings print as one line, ``envmap-jax CMD: warning: ...``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import signal
 import sys
+import threading
 import time
+import warnings
 
 from ..errors import EnvmapError
 from ._commands import add_parsers
 from ._fit import add_fit_parser
 
+# Python keyword arguments of the library that a command's own options pass: an error
+# that suggests the keyword is printed with the option instead (errors.Suggestion).
+_OPTION_FOR_KEYWORD = {"nonfinite": "nonfinite", "layout": "from_layout"}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with usage errors as one line (not the usage block) and status 2."""
+
+    def error(self, message: str):  # noqa: D401 - argparse's API
+        raise _UsageExit(f"{self.prog}: error: {message} (see {self.prog} --help)")
+
+
+class _UsageExit(Exception):
+    pass
+
+
+class _Terminated(KeyboardInterrupt):
+    """TERM or HUP, raised like Ctrl-C so that every cleanup path runs."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="envmap-jax", description="Differentiable environment lighting in JAX.")
-    sub = p.add_subparsers(dest="command", required=True)
+    p = _Parser(prog="envmap-jax", description="Differentiable environment lighting in JAX.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     add_parsers(sub)
     add_fit_parser(sub)
     return p
 
 
+def _subparser(parser: argparse.ArgumentParser, command: str) -> argparse.ArgumentParser | None:
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action.choices.get(command)
+    return None
+
+
+def _message(e: BaseException, parser, command: str) -> str:
+    """The one line for an error: its first line, with a suggested keyword argument
+    given as this command's option (or, if it has none, as the command that has one)."""
+    sugg = getattr(e, "suggestion", None)
+    text = str(e).strip()
+    if sugg is not None:
+        sp = _subparser(parser, command)
+        dest = _OPTION_FOR_KEYWORD.get(sugg.keyword, sugg.keyword)
+        flag = next((a.option_strings[0] for a in (sp._actions if sp else []) if a.dest == dest and a.option_strings), None)
+        reason = e.reason.strip()
+        if flag is not None:
+            text = f"{reason}; {sugg.option(flag)}"
+        else:
+            conv = _convert_hint(sugg)
+            text = f"{reason}; {conv}" if conv else reason
+    return text.splitlines()[0] if text else type(e).__name__
+
+
+def _convert_hint(sugg) -> str:
+    """The ``convert`` call that turns a file into one the other commands read."""
+    flag = {"nonfinite": "--nonfinite", "layout": "--from"}.get(sugg.keyword)
+    if flag is None:
+        return ""
+    alts = " or ".join(f"{flag} {v}" for v in sugg.values)
+    return f"make a readable copy with `envmap-jax convert IN OUT --to latlong {alts}`"
+
+
+@contextlib.contextmanager
+def _signals_as_exceptions():
+    """TERM and HUP raise like INT while a command runs (main thread only), so that
+    temporaries are removed; the previous handlers come back afterwards."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise _Terminated(signum)
+
+    old = {}
+    for name in ("SIGTERM", "SIGHUP"):
+        if hasattr(signal, name):
+            sig = getattr(signal, name)
+            old[sig] = signal.signal(sig, handler)
+    try:
+        yield
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+@contextlib.contextmanager
+def _one_line_warnings(command: str):
+    """Warnings as ``envmap-jax CMD: warning: MESSAGE`` (no source path, no code line)."""
+    seen: set[str] = set()
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        text = str(message).strip().splitlines()[0] if str(message).strip() else category.__name__
+        if text not in seen:
+            seen.add(text)
+            print(f"envmap-jax {command}: warning: {text}", file=sys.stderr)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("default")
+        warnings.showwarning = show
+        yield
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run ``envmap-jax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status:
+    0 done, 2 bad input (one line on stderr), 1 internal error, 128 + N on signal N."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except _UsageExit as e:
+        print(str(e), file=sys.stderr)
+        return 2
+    except SystemExit as e:  # --help
+        return e.code if isinstance(e.code, int) else 0
     t0 = time.perf_counter()
     try:
-        code = args.func(args)
+        with _signals_as_exceptions(), _one_line_warnings(args.command):
+            code = args.func(args)
     except (EnvmapError, ValueError, FileNotFoundError) as e:
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        print(f"envmap-jax {args.command}: error: {msg}", file=sys.stderr)
+        print(f"envmap-jax {args.command}: error: {_message(e, parser, args.command)}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # output piped into `head` and friends
         return 0
-    except KeyboardInterrupt:
-        print(f"envmap-jax {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        signum = getattr(e, "signum", signal.SIGINT)
+        print(f"envmap-jax {args.command}: interrupted ({signal.Signals(signum).name})",
+              file=sys.stderr)
+        return 128 + int(signum)
+    except MemoryError:
+        print(f"envmap-jax {args.command}: error: out of memory; lower the sizes, or "
+              "$ENVMAP_JAX_MAX_MEMORY so that such requests are refused up front", file=sys.stderr)
+        return 2
     except Exception as e:  # noqa: BLE001 - one line, not a JAX traceback, for the user
         if os.environ.get("ENVMAP_JAX_DEBUG"):
             raise
@@ -64,4 +186,3 @@ def main(argv: list[str] | None = None) -> int:
     if os.environ.get("ENVMAP_JAX_VERBOSE"):
         print(f"({time.perf_counter() - t0:.2f} s)", file=sys.stderr)
     return code
-
