@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from .sphere import _sum_last
+from .sphere import check_directions, rescale_directions, safe_normalize
 
 FACE_NAMES = ("+X", "-X", "+Y", "-Y", "+Z", "-Z")
 
@@ -83,17 +83,38 @@ def _face_select(x, y, z, xp):
     return face, sc, tc, ma
 
 
+def _face_project(dirs):
+    """Face index, ``(s, t)`` and the base texel of the lookup, for well-scaled directions.
+
+    Branch-free (selects only); one reciprocal of the major axis instead of two divisions.
+    ``dirs`` must come from :func:`~envmap_jax.maps.sphere.rescale_directions` (major axis
+    in [0.5, 1) or exactly zero), so ``1 / ma`` and its derivative are well conditioned.
+    """
+    x, y, z = dirs[..., 0], dirs[..., 1], dirs[..., 2]
+    ax, ay, az = jnp.abs(x), jnp.abs(y), jnp.abs(z)
+    is_x = (ax >= ay) & (ax >= az)
+    is_y = (~is_x) & (ay >= az)
+    ma = jnp.where(is_x, ax, jnp.where(is_y, ay, az))
+    neg = jnp.where(is_x, x, jnp.where(is_y, y, z)) < 0  # -0 picks the positive face, as >= 0
+    face = jnp.where(is_x, 0, jnp.where(is_y, 2, 4)).astype(jnp.int32) + neg.astype(jnp.int32)
+    sc = jnp.where(is_x, jnp.where(neg, z, -z), jnp.where(is_y, x, jnp.where(neg, -x, x)))
+    tc = jnp.where(is_y, jnp.where(neg, -z, z), -y)
+    ok = ma > 0
+    inv = jnp.where(ok, 1.0 / jnp.where(ok, ma, 1.0), 0.0)
+    return face, sc * inv, tc * inv
+
+
 def face_st(
     dirs: Float[Array, "... 3"],
 ) -> tuple[Int[Array, "..."], Float[Array, "..."], Float[Array, "..."]]:
-    """Face index and ``(s, t)`` in [0, 1] for each direction (any length; zero -> face 0)."""
-    dirs = jnp.asarray(dirs)
-    face, sc, tc, ma = _face_select(dirs[..., 0], dirs[..., 1], dirs[..., 2], jnp)
-    ok = ma > 0
-    inv = jnp.where(ok, 1.0 / jnp.where(ok, ma, 1.0), 0.0)
-    s = 0.5 * (sc * inv + 1.0)
-    t = 0.5 * (tc * inv + 1.0)
-    return face.astype(jnp.int32), s, t
+    """Face index and ``(s, t)`` in [0, 1] for each direction (any length; zero -> face 0).
+
+    Values and gradients are finite for every input (see
+    :func:`~envmap_jax.maps.sphere.rescale_directions`).
+    """
+    dirs = rescale_directions(check_directions(dirs))
+    face, qs, qt = _face_project(dirs)
+    return face, 0.5 * qs + 0.5, 0.5 * qt + 0.5
 
 
 def _face_point(face, sc, tc, xp):
@@ -117,8 +138,6 @@ def face_st_to_dir(
     face: Int[Array, "..."], s: Float[Array, "..."], t: Float[Array, "..."]
 ) -> Float[Array, "... 3"]:
     """Unit direction for face index and ``(s, t)`` (the inverse of :func:`face_st`)."""
-    from .sphere import safe_normalize
-
     s = jnp.asarray(s)
     p = _face_point(jnp.asarray(face), 2.0 * s - 1.0, 2.0 * jnp.asarray(t) - 1.0, jnp)
     return safe_normalize(p)
@@ -221,9 +240,26 @@ def padded_faces(faces: Float[Array, "6 S S C"]) -> Float[Array, "6 S+2 S+2 C"]:
 
 
 def _gather(flat, idx):
-    """Rows ``flat[idx]`` for indices that are in range by construction (clipped upstream):
-    skipping XLA's bounds handling makes the gather measurably faster."""
-    return flat.at[idx].get(mode="promise_in_bounds")
+    """Rows ``flat[idx]`` of a (T, C) table for indices in range by construction (clipped
+    upstream). ``lax.gather`` directly: no negative-index wrap, no bounds handling."""
+    dn = jax.lax.GatherDimensionNumbers(offset_dims=(idx.ndim,), collapsed_slice_dims=(0,), start_index_map=(0,))
+    return jax.lax.gather(flat, idx[..., None], dn, slice_sizes=(1, flat.shape[1]), mode="promise_in_bounds")
+
+
+def materialize(*arrays):
+    """The arrays unchanged, computed once before their consumers.
+
+    XLA's CPU fuser would otherwise inline the face selection into every gathered element
+    (C channels x 4 texels each recompute it). A reduction is never fused into a consumer,
+    so each array goes through ``max(a, lowest)`` over a length-2 axis, which is ``a``
+    (its derivative is 1). ``lax.optimization_barrier`` would be the natural tool, but the
+    CPU compiler removes it before fusion.
+    """
+    out = []
+    for a in arrays:
+        low = jnp.iinfo(a.dtype).min if jnp.issubdtype(a.dtype, jnp.integer) else -jnp.inf
+        out.append(jnp.max(jnp.stack([a, jnp.full_like(a, low)], axis=-1), axis=-1))
+    return tuple(out)
 
 
 def bilinear4(flat, i00, i01, i10, i11, fx, fy):
@@ -240,8 +276,9 @@ def bilinear4(flat, i00, i01, i10, i11, fx, fy):
     return top + wy * (bot - top)
 
 
-def _bilinear_flat(flat, face, s, t, size, offset):
-    """Bilinear sample of padded, flattened faces of face size ``size`` (may be traced)."""
+def _bilinear_coords(face, s, t, size, offset):
+    """Base row (top-left texel) in padded, flattened faces of face size ``size`` (may be
+    traced) and the bilinear fractions."""
     p = size + 2
     sizef = size.astype(s.dtype) if hasattr(size, "astype") else float(size)
     x = s * sizef + 0.5
@@ -250,10 +287,19 @@ def _bilinear_flat(flat, face, s, t, size, offset):
     y0f = jnp.clip(jnp.floor(y), 0.0, sizef)
     fx = jnp.clip(x - x0f, 0.0, 1.0)
     fy = jnp.clip(y - y0f, 0.0, 1.0)
-    x0 = x0f.astype(jnp.int32)
-    y0 = y0f.astype(jnp.int32)
-    base = offset + (face * p + y0) * p + x0
+    base = offset + (face * p + y0f.astype(jnp.int32)) * p + x0f.astype(jnp.int32)
+    return base, fx, fy
+
+
+def bilinear_flat(flat, face, s, t, size, offset=0):
+    """Bilinear sample of padded, flattened faces (T, C) of face size ``size`` (may be
+    traced), faces starting at row ``offset`` (mip chains concatenate levels)."""
+    base, fx, fy = materialize(*_bilinear_coords(face, s, t, size, offset))
+    p = size + 2
     return bilinear4(flat, base, base + 1, base + p, base + p + 1, fx, fy)
+
+
+_bilinear_flat = bilinear_flat  # old private name (lighting.specular imports it)
 
 
 class PaddedCube(eqx.Module):

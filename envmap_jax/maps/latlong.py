@@ -10,8 +10,11 @@ texel ``(i, j)`` centred at ``((j + 0.5) / W, (i + 0.5) / H)``. Inverse:
 
 Bilinear lookup wraps in longitude. Between the first row's centres and the pole it blends
 linearly toward the pole value, the mean of that row (likewise at the bottom), so the
-lookup is continuous *at* the pole (where longitude is undefined) and its gradients are
-finite there.
+lookup is continuous *at* the pole (where longitude is undefined). There the lookup is
+a cone, ``L = P + (theta / theta_0) (R(phi) - P)`` (``R`` the first row's interpolant,
+``theta_0 = pi / 2H``), which has no gradient exactly at the pole; the gradient with
+respect to the (unnormalised) direction is defined there as the limit of central
+differences, ``dL/dx = (R(+x) - R(-x)) / (2 theta_0 |y|)`` (likewise z; 0 along y).
 Other systems' lat-long conventions are converted in :mod:`envmap_jax.maps.convert`.
 """
 
@@ -20,12 +23,13 @@ from __future__ import annotations
 import functools
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .cubemap import bilinear4
-from .sphere import safe_atan2, safe_sqrt
+from .cubemap import bilinear4, materialize
+from .sphere import _TINY, check_directions, rescale_directions, safe_atan2, safe_sqrt
 
 
 class LatLong(eqx.Module):
@@ -53,12 +57,22 @@ class LatLong(eqx.Module):
 
 def dir_to_uv(dirs: Float[Array, "... 3"]) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
     """``(u, v)`` in [0, 1) x [0, 1] for directions of any length (zero -> (0, 0))."""
-    x, y, z = dirs[..., 0], dirs[..., 1], dirs[..., 2]
-    u = safe_atan2(x, -z) * (0.5 / np.pi)
-    u = jnp.where(u < 0, u + 1.0, u)
-    rho = safe_sqrt(x * x + z * z)
-    v = safe_atan2(rho, y) * (1.0 / np.pi)
+    u, v, _ = _uv(rescale_directions(check_directions(dirs)))
     return u, v
+
+
+def _uv(dirs):
+    """(u, v) and the pole mask for rescaled directions. Within 1e-15 of the axis (where
+    ``safe_sqrt`` gives rho = 0) the longitude is set to 0 with a zero gradient: the
+    value there is the pole's whatever the longitude, and 1 / rho^2 would overflow."""
+    x, y, z = dirs[..., 0], dirs[..., 1], dirs[..., 2]
+    rho2 = x * x + z * z
+    pole = rho2 <= _TINY
+    u = safe_atan2(jnp.where(pole, 0.0, x), jnp.where(pole, 0.0, -z)) * (0.5 / np.pi)
+    u = jnp.where(u < 0, u + 1.0, u)
+    rho = safe_sqrt(rho2)
+    v = safe_atan2(rho, y) * (1.0 / np.pi)
+    return u, v, pole
 
 
 def uv_to_dir(u: Float[Array, "..."], v: Float[Array, "..."], xp=jnp) -> Float[Array, "... 3"]:
@@ -95,13 +109,51 @@ def texel_solid_angles(height: int, width: int | None = None, dtype=jnp.float32)
     return jnp.asarray(_solid_angles_np(height, width), dtype=dtype)
 
 
+def _row_at(row, u):
+    """Row ``row`` (W, C) linearly interpolated in u (wrapping), at a static u."""
+    w = row.shape[0]
+    x = (u * w - 0.5) % w
+    j0 = int(np.floor(x))
+    f = x - j0
+    return (1.0 - f) * row[j0] + f * row[(j0 + 1) % w]
+
+
+def _pole_gradient_term(img, dirs, at_pole):
+    """Zero in value; its gradient at the poles is the central-difference limit (module doc).
+
+    ``(x - stop_gradient(x)) gx + (z - stop_gradient(z)) gz`` over ``|y|``, where
+    ``gx = (R(u(+x)) - R(u(-x))) / (2 theta_0)``: ``u(+x) = 1/4, u(-x) = 3/4, u(+z) = 1/2,
+    u(-z) = 0`` on the first row (north) or the last (south).
+    """
+    h = img.shape[0]
+    inv_2theta0 = h / np.pi  # 1 / (2 theta_0), theta_0 = pi / (2 H)
+    x, y, z = dirs[..., 0], dirs[..., 1], dirs[..., 2]
+    rows = (img[0], img[-1])
+    gx = [(_row_at(r, 0.25) - _row_at(r, 0.75)) * inv_2theta0 for r in rows]
+    gz = [(_row_at(r, 0.5) - _row_at(r, 0.0)) * inv_2theta0 for r in rows]
+    north = (y > 0)[..., None]
+    gx = jnp.where(north, gx[0], gx[1])
+    gz = jnp.where(north, gz[0], gz[1])
+    ay = jnp.abs(y)
+    on = at_pole & (ay > 0)  # not the zero vector
+    inv_y = jnp.where(on, 1.0 / jnp.where(on, ay, 1.0), 0.0)[..., None]
+    dx = (x - jax.lax.stop_gradient(x))[..., None]
+    dz = (z - jax.lax.stop_gradient(z))[..., None]
+    return (dx * gx + dz * gz) * inv_y
+
+
 def lookup_latlong(
     env: LatLong, dirs: Float[Array, "... 3"], filter: str = "bilinear"
 ) -> Float[Array, "... C"]:
-    """Radiance of a lat-long map looking along ``dirs``; bilinear (seamless) or nearest."""
+    """Radiance of a lat-long map looking along ``dirs``; bilinear (seamless) or nearest.
+
+    Gradients with respect to ``dirs`` are exact everywhere off the poles and the
+    central-difference limit on them (module doc).
+    """
     img = env.image
     h, w, c = img.shape
-    u, v = dir_to_uv(jnp.asarray(dirs))
+    dirs = rescale_directions(check_directions(dirs))
+    u, v, at_pole = _uv(dirs)
     if filter == "nearest":
         j = jnp.clip(jnp.floor(u * w), 0, w - 1).astype(jnp.int32)
         i = jnp.clip(jnp.floor(v * h), 0, h - 1).astype(jnp.int32)
@@ -128,4 +180,6 @@ def lookup_latlong(
     fx = jnp.clip(x - x0f, 0.0, 1.0)
     fy = jnp.clip(y - y0f, 0.0, 1.0)
     base = y0f.astype(jnp.int32) * wp + x0f.astype(jnp.int32)
-    return bilinear4(flat, base, base + 1, base + wp, base + wp + 1, fx, fy)
+    base, fx, fy = materialize(base, fx, fy)
+    out = bilinear4(flat, base, base + 1, base + wp, base + wp + 1, fx, fy)
+    return out + _pole_gradient_term(img, dirs, at_pole)

@@ -7,6 +7,7 @@ from jaxtyping import Array, Float
 from .cubemap import CubeMap, CubeMip, PaddedCube, lookup_cube, lookup_lod
 from .latlong import LatLong, lookup_latlong
 from .probe_maps import Angular, MirrorBall, lookup_probe
+from .sphere import check_directions
 
 EnvMap = CubeMap | PaddedCube | LatLong | MirrorBall | Angular
 
@@ -16,8 +17,13 @@ def lookup(env: EnvMap, dirs: Float[Array, "... 3"], filter: str = "bilinear") -
 
     ``filter``: ``"bilinear"`` (seamless across cube edges and corners, wrapping in
     longitude, continuous at the poles) or ``"nearest"``. Pure; jit/grad/vmap-able in
-    both the map and the directions.
+    both the map and the directions. ``dirs`` must have a last axis of 3
+    (:class:`~envmap_jax.errors.ShapeError` otherwise, naming the shape). Values and
+    gradients are finite for every direction; the gradient with respect to ``dirs`` is
+    that of the lookup as a function of the unnormalised direction (zero below
+    ``max |d_i| = 2^-102``; see :func:`~envmap_jax.maps.sphere.rescale_directions`).
     """
+    dirs = check_directions(dirs)
     if isinstance(env, (CubeMap, PaddedCube)):
         return lookup_cube(env, dirs, filter)
     if isinstance(env, LatLong):

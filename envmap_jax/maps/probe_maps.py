@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .sphere import safe_norm, safe_normalize, safe_sqrt, safe_atan2
+from .sphere import check_directions, rescale_directions, safe_atan2, safe_norm, safe_normalize, safe_sqrt
 
 
 class MirrorBall(eqx.Module):
@@ -119,6 +119,7 @@ def _nearest_image(img, a, b):
 
 def lookup_probe(env: MirrorBall | Angular, dirs: Float[Array, "... 3"], filter: str = "bilinear"):
     """Radiance of a probe image looking along ``dirs``."""
+    dirs = rescale_directions(check_directions(dirs))
     if isinstance(env, MirrorBall):
         a, b = mirrorball_dir_to_ab(dirs)
     else:

@@ -16,6 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ..errors import ShapeError
+
 _TINY = 1e-30
 
 
@@ -29,6 +31,57 @@ def _sum_last(x: Float[Array, "... d"]) -> Float[Array, "..."]:
     for k in range(1, d):
         out = out + x[..., k]
     return out
+
+
+def check_directions(dirs, name: str = "dirs") -> Float[Array, "... 3"]:
+    """``dirs`` as an array of shape (..., 3), or :class:`~envmap_jax.errors.ShapeError`.
+
+    A last axis of 1, 2 or 4 is never read as something else: JAX clamps out-of-range
+    indices, so ``d[..., 2]`` of a (N, 2) array would silently be ``d[..., 1]``.
+    """
+    dirs = jnp.asarray(dirs)
+    if dirs.ndim == 0 or dirs.shape[-1] != 3:
+        raise ShapeError(f"{name} must have shape (..., 3) (3-vectors in the last axis); got shape {tuple(dirs.shape)}")
+    if not jnp.issubdtype(dirs.dtype, jnp.floating):
+        dirs = dirs.astype(jnp.float32)
+    return dirs
+
+
+# Below this largest |component| a direction's gradient is set to zero (see
+# :func:`rescale_directions`); 2^-102 ~ 2e-31 keeps every gradient finite in float32 (a
+# 3e5 step between neighbouring texels of a 256^2 face gives at most ~2e38) while any
+# direction of length 1e-30 keeps its exact gradient.
+_MIN_SCALE_EXP = -102
+
+
+@jax.custom_jvp
+def rescale_directions(dirs: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+    """``dirs`` times an exact power of two that brings its largest |component| into [0.5, 1).
+
+    A direction-only function ``f(d) = f(c d)`` (c > 0) is then evaluated on well-scaled
+    input; its gradient with respect to the raw ``d`` is ``c grad f(c d)``, exact, with no
+    ``1 / |d|^2`` factor that overflows for tiny ``d`` (a bilinear cube lookup at
+    ``|d| = 1e-30`` used to give NaN). The scale ``c = 2^-e`` is piecewise constant, so the
+    JVP is ``c dd``. For ``max|d_i| < 2^-102`` (incl. zero; XLA's CPU flushes float32
+    denormals to zero) the tangent is zero: the exact one would overflow float32.
+    """
+    return _rescale(dirs)[0]
+
+
+def _rescale(dirs):
+    m = jnp.maximum(jnp.maximum(jnp.abs(dirs[..., 0]), jnp.abs(dirs[..., 1])), jnp.abs(dirs[..., 2]))
+    _, e = jnp.frexp(m)  # m = f 2^e, f in [0.5, 1); e = 0 for m = 0
+    e = jnp.clip(e, -125, 125)
+    c = jnp.ldexp(jnp.ones_like(m), -e)
+    ok = e >= _MIN_SCALE_EXP + 1
+    return dirs * c[..., None], c, ok
+
+
+@rescale_directions.defjvp
+def _rescale_directions_jvp(primals, tangents):
+    (dirs,), (dd,) = primals, tangents
+    out, c, ok = _rescale(dirs)
+    return out, jnp.where(ok[..., None], dd * c[..., None], 0.0)
 
 
 def dot(a: Float[Array, "... 3"], b: Float[Array, "... 3"]) -> Float[Array, "..."]:

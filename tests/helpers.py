@@ -1,0 +1,131 @@
+"""Shared test helpers (append-only: add new functions at the end, never edit existing ones).
+
+Float64 numpy references of the map lookups, independent of the JAX code paths they
+check (scripts/bench_lookup.py imports them too).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from envmap_jax.maps import cubemap as _cube
+
+
+# OpenGL cube-map face table (DESIGN.md): face -> (major axis, sign, sc, tc) with sc, tc
+# given as (axis, sign) of the direction components.
+_GL_TABLE = {
+    0: (0, +1, (2, -1), (1, -1)),  # +X: sc = -z, tc = -y
+    1: (0, -1, (2, +1), (1, -1)),  # -X: sc = +z, tc = -y
+    2: (1, +1, (0, +1), (2, +1)),  # +Y: sc = +x, tc = +z
+    3: (1, -1, (0, +1), (2, -1)),  # -Y: sc = +x, tc = -z
+    4: (2, +1, (0, +1), (1, -1)),  # +Z: sc = +x, tc = -y
+    5: (2, -1, (0, -1), (1, -1)),  # -Z: sc = -x, tc = -y
+}
+
+
+def np_face_coords(d, face):
+    """(s, t) of directions ``d`` projected onto the plane of one given face (any dtype)."""
+    axis, sign, (sa, ss), (ta, ts) = _GL_TABLE[face]
+    ma = np.abs(d[..., axis])
+    s = 0.5 * (ss * d[..., sa] / ma + 1.0)
+    t = 0.5 * (ts * d[..., ta] / ma + 1.0)
+    return s, t
+
+
+def np_face_st(d):
+    """Face index (largest |component|, ties X before Y before Z) and (s, t), in d's dtype."""
+    a = np.abs(d)
+    axis = np.argmax(a, axis=-1)  # first maximum: X before Y before Z
+    positive = np.take_along_axis(d, axis[..., None], -1)[..., 0] >= 0
+    face = 2 * axis + (~positive)
+    s = np.empty(d.shape[:-1], d.dtype)
+    t = np.empty(d.shape[:-1], d.dtype)
+    for f in range(6):
+        m = face == f
+        s[m], t[m] = np_face_coords(d[m], f)
+    return face, s, t
+
+
+def np_face_dirs(size, face, dtype=np.float64):
+    """Unit directions of the cell-centred texel grid of one face, (size, size, 3)."""
+    c = (np.arange(size, dtype=dtype) + 0.5) / size * 2.0 - 1.0
+    tc, sc = np.meshgrid(c, c, indexing="ij")
+    axis, sign, (sa, ss), (ta, ts) = _GL_TABLE[face]
+    d = np.zeros((size, size, 3), dtype)
+    d[..., axis] = sign
+    d[..., sa] = ss * sc
+    d[..., ta] = ts * tc
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def np_cube_solid_angles(size):
+    """Exact solid angles of the texels of one face (size, size), float64."""
+    e = np.linspace(-1.0, 1.0, size + 1)
+
+    def area(x, y):
+        return np.arctan2(x * y, np.sqrt(x * x + y * y + 1.0))
+
+    x0, x1, y0, y1 = e[None, :-1], e[None, 1:], e[:-1, None], e[1:, None]
+    return area(x1, y1) - area(x0, y1) - area(x1, y0) + area(x0, y0)
+
+
+def np_padded_faces64(faces):
+    """Seamless padded faces in float64, from the library's padding tables (same definition)."""
+    size, chans = faces.shape[1], faces.shape[3]
+    src, corners, corner_pos = _cube._pad_tables(size)
+    flat = np.asarray(faces, np.float64).reshape(-1, chans)[src.reshape(-1)]
+    flat[corner_pos] = flat[corners].mean(axis=1)
+    return flat  # (6 (S+2)^2, C)
+
+
+def np_cube_bilinear64(padded_flat, size, face, s, t):
+    """Bilinear sample of padded flattened faces (as the library defines it), float64."""
+    p = size + 2
+    x = s * size + 0.5
+    y = t * size + 0.5
+    x0 = np.clip(np.floor(x), 0, size)
+    y0 = np.clip(np.floor(y), 0, size)
+    fx = np.clip(x - x0, 0.0, 1.0)[..., None]
+    fy = np.clip(y - y0, 0.0, 1.0)[..., None]
+    base = (face * p + y0.astype(np.int64)) * p + x0.astype(np.int64)
+    v00, v01 = padded_flat[base], padded_flat[base + 1]
+    v10, v11 = padded_flat[base + p], padded_flat[base + p + 1]
+    top = v00 + fx * (v01 - v00)
+    bot = v10 + fx * (v11 - v10)
+    return top + fy * (bot - top)
+
+
+def np_latlong_uv(d):
+    """Our lat-long (u, v): u = atan2(x, -z) / 2pi mod 1, v = acos(y / |d|) / pi."""
+    u = np.arctan2(d[..., 0], -d[..., 2]) / (2.0 * np.pi)
+    u = np.where(u < 0, u + 1.0, u)
+    v = np.arctan2(np.hypot(d[..., 0], d[..., 2]), d[..., 1]) / np.pi
+    return u, v
+
+
+def np_uv_to_dir(u, v):
+    th, ph = np.pi * v, 2.0 * np.pi * u
+    return np.stack([np.sin(th) * np.sin(ph), np.cos(th), -np.sin(th) * np.cos(ph)], axis=-1)
+
+
+def np_latlong_bilinear64(img, d):
+    """Bilinear lat-long lookup in float64: wraps in longitude; between the outer row
+    centres and the poles it blends toward the pole value (the mean of the outer row)."""
+    h, w, c = img.shape
+    u, v = np_latlong_uv(np.asarray(d, np.float64))
+    x = u * w - 0.5
+    yr = v * h - 0.5
+    y = np.where(yr < 0, 1.0 + 2.0 * yr, np.where(yr > h - 1, h + 2.0 * (yr - (h - 1)), yr + 1.0))
+    x0 = np.floor(x)
+    y0 = np.clip(np.floor(y), 0, h)
+    fx = (x - x0)[..., None]
+    fy = np.clip(y - y0, 0.0, 1.0)[..., None]
+    x0 = x0.astype(np.int64) % w
+    x1 = (x0 + 1) % w
+    y0 = y0.astype(np.int64)
+    y1 = np.minimum(y0 + 1, h + 1)
+    padded = np.concatenate([img[:1].mean(axis=1, keepdims=True).repeat(w, 1), img,
+                             img[-1:].mean(axis=1, keepdims=True).repeat(w, 1)], axis=0)
+    a = padded[y0, x0] + fx * (padded[y0, x1] - padded[y0, x0])
+    b = padded[y1, x0] + fx * (padded[y1, x1] - padded[y1, x0])
+    return a + fy * (b - a)
