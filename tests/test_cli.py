@@ -242,3 +242,306 @@ def test_fit_command_with_two_views(tmp_path):
     (tmp_path / "bad.json").write_text("[null]")
     r = run("fit", *paths, "--views", "--out", tmp_path / "o.exr", "--rotations", tmp_path / "bad.json", cwd=tmp_path)
     assert r.returncode == 2 and "2 entries" in r.stderr and not (tmp_path / "o.exr").exists()
+
+
+# --------------------------------------------------------------------------------------
+# Bad input (issue 14): in-process `main([...])` where possible (each subprocess pays the
+# JAX import), real subprocesses for signals.
+
+from envmap_jax.cli import build_parser, main
+
+
+def cli(capsys, *args):
+    """``envmap-jax ARGS`` in this process: (status, stdout, stderr lines)."""
+    rc = main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return rc, out, [l for l in err.splitlines() if l.strip() and not l.startswith("libpng")]
+
+
+def leftovers(folder, keep):
+    """Files in ``folder`` other than ``keep`` (outputs, temporaries)."""
+    return sorted(set(os.listdir(folder)) - {os.path.basename(str(k)) for k in keep})
+
+
+@pytest.fixture
+def photo(tmp_path):
+    from envmap_jax.io import write_image
+
+    path = tmp_path / "p.png"
+    write_image(path, np.full((32, 32, 3), 0.3, np.float32))
+    return path
+
+
+@pytest.mark.parametrize("args,needs", [
+    (["convert", "{sky}", "o.exr", "--to", "cube", "--size", 100000], "memory limit"),  # was rc 134 (C++ abort)
+    (["convert", "{sky}", "o.exr", "--to", "latlong", "--size", 100000], "memory limit"),  # grew without end
+    (["irradiance", "{sky}", "o.exr", "--method", "sh", "--order", 100], "order limit"),  # ran for minutes
+    (["irradiance", "{sky}", "o.exr", "--size", 100000], "memory limit"),  # was rc 1
+    (["render", "{sky}", "o.exr", "--object", "sphere", "--material", "mirror", "--size", "100000,100000"], "memory limit"),
+    (["fit", "{photo}", "--out", "o.exr", "--size", 100000], "memory limit"),
+])
+def test_sizes_over_the_limits_are_refused_up_front(capsys, sky, photo, tmp_path, monkeypatch, args, needs):
+    monkeypatch.chdir(tmp_path)
+    args = [str(a).format(sky=sky, photo=photo) for a in args]
+    rc, out, err = cli(capsys, *args)
+    assert rc == 2 and len(err) == 1 and needs in err[0], (args, rc, err)
+    assert "ENVMAP_JAX_MAX_" in err[0]  # says how to raise it
+    assert leftovers(tmp_path, [sky, photo]) == []
+
+
+def test_memory_limit_is_overridable(capsys, sky, tmp_path, monkeypatch):
+    monkeypatch.setenv("ENVMAP_JAX_MAX_MEMORY", "1K")
+    rc, _, err = cli(capsys, "convert", sky, tmp_path / "o.exr", "--to", "cube", "--size", 4)
+    assert rc == 2 and "1 KiB" in err[0] and not (tmp_path / "o.exr").exists(), err
+    monkeypatch.setenv("ENVMAP_JAX_MAX_MEMORY", "lots")
+    rc, _, err = cli(capsys, "convert", sky, tmp_path / "o.exr", "--to", "cube", "--size", 4)
+    assert rc == 2 and "ENVMAP_JAX_MAX_MEMORY" in err[0], err
+    monkeypatch.setenv("ENVMAP_JAX_MAX_MEMORY", "64T")
+    rc, _, err = cli(capsys, "convert", sky, tmp_path / "o.exr", "--to", "cube", "--size", 4)
+    assert rc == 0 and E.io.read_envmap(tmp_path / "o.exr").size == 4, err
+    monkeypatch.setenv("ENVMAP_JAX_MAX_SH_ORDER", "1")
+    rc, _, err = cli(capsys, "irradiance", sky, tmp_path / "i.exr", "--method", "sh", "--order", 2)
+    assert rc == 2 and "limit 1" in err[0], err
+
+
+def test_absurd_header_refused_before_reading(capsys, tmp_path):
+    """A Radiance header claiming 10^5 x 10^5 pixels (40 GB of float RGB) and no data."""
+    bad = tmp_path / "huge.hdr"
+    bad.write_bytes(b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 100000 +X 100000\n\x02\x02\x00\x10")
+    rc, _, err = cli(capsys, "info", bad)
+    assert rc == 2 and len(err) == 1 and ("memory limit" in err[0] or "corrupt" in err[0]), err
+
+
+def test_one_output_never_replaces_another(capsys, sky, photo, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    before = sky.read_bytes()
+    os.link(sky, tmp_path / "hard.exr")
+    os.symlink(sky, tmp_path / "soft.exr")
+    for args in [
+        ["fit", photo, "--out", "env.exr", "--report", "env.exr"],  # exited 0 and lost the map
+        ["fit", photo, "--out", "env.exr", "--report", "env.uncertainty.exr"],  # a derived output
+        ["fit", photo, "--out", "env.exr", "--report", "./env.residual.exr"],
+        ["irradiance", sky, "out.exr", "--sh-json", "out.exr"],  # exited 0 and lost the map
+        ["irradiance", sky, "hard.exr"],  # a hard link to the input
+        ["convert", sky, "soft.exr", "--to", "cube"],  # a symlink to the input
+        ["render", sky, "soft.exr", "--object", "sphere", "--material", "mirror"],
+    ]:
+        rc, _, err = cli(capsys, *args)
+        assert rc == 2 and len(err) == 1, (args, err)
+        assert "same file" in err[0] or "is the input" in err[0], (args, err)
+        assert leftovers(tmp_path, [sky, photo, "hard.exr", "soft.exr"]) == [], args
+    assert sky.read_bytes() == before
+
+
+def test_a_failing_run_leaves_no_outputs(capsys, sky, photo, tmp_path, monkeypatch):
+    """Every output is checked before the work, and written as one group: a failure at
+    any point (here the JSON after the map) leaves none of them, nor a temporary."""
+    monkeypatch.chdir(tmp_path)
+    for args in [["irradiance", sky, "irr.exr", "--size", 4, "--sh-json", "missing/sh.json"],
+                 ["fit", photo, "--out", "env.exr", "--report", "missing/r.json"]]:
+        rc, _, err = cli(capsys, *args)
+        assert rc == 2 and "missing" in err[0], err
+        assert leftovers(tmp_path, [sky, photo]) == [], args
+    import envmap_jax.lighting.sh_export as sh_export
+
+    def broken(report):
+        raise ValueError("the JSON could not be made")
+
+    monkeypatch.setattr(sh_export, "to_json", broken)
+    rc, _, err = cli(capsys, "irradiance", sky, "irr.exr", "--method", "sh", "--size", 4, "--sh-json", "sh.json")
+    assert rc == 2 and "could not be made" in err[0], err
+    assert leftovers(tmp_path, [sky, photo]) == []  # irr.exr was written to a temporary and removed
+
+
+def test_fit_and_render_check_outputs_before_the_work(capsys, sky, photo, tmp_path, monkeypatch):
+    import importlib
+
+    import envmap_jax.inverse as inverse
+
+    render_mod = importlib.import_module("envmap_jax.render.render")  # the package's `render` is a function
+
+    def no_work(*a, **k):
+        raise AssertionError("the work started before the outputs were checked")
+
+    monkeypatch.setattr(inverse, "fit_probe", no_work)
+    monkeypatch.setattr(render_mod, "render_to_file", no_work)
+    for args in [["fit", photo, "--out", tmp_path / "nodir" / "env.exr"],
+                 ["fit", photo, "--out", tmp_path / "env.txt"],
+                 ["render", sky, tmp_path / "nodir" / "r.exr", "--object", "sphere", "--material", "mirror"],
+                 ["render", sky, tmp_path / "r.exr", "--object", "sphere", "--material", "mirror", "--fov", 0]]:
+        rc, _, err = cli(capsys, *args)
+        assert rc == 2 and len(err) == 1 and "work started" not in err[0], (args, err)
+
+
+@pytest.mark.parametrize("args", [
+    ["convert", "{sky}", "o.exr", "--to", "cube", "--rotate", "nan,0,0"],  # wrote a constant map, exit 0
+    ["convert", "{sky}", "o.exr", "--to", "cube", "--rotate", "0,inf,0"],
+    ["convert", "{sky}", "o.exr", "--from", "mirrorball", "--to", "cube", "--sphere", "nan,4,4"],
+    ["render", "{sky}", "o.exr", "--object", "sphere", "--material", "mirror", "--fov", "nan"],
+    ["render", "{sky}", "o.exr", "--object", "sphere", "--material", "mirror", "--exposure", "inf"],
+    ["render", "{sky}", "o.exr", "--object", "sphere", "--material", "mirror", "--eye", "0,nan,4"],
+    ["fit", "{photo}", "--out", "o.exr", "--fov", "nan"],
+    ["fit", "{photo}", "--out", "o.exr", "--model-error", "inf"],
+    ["fit", "{photo}", "--out", "o.exr", "--sphere", "16,16,nan"],
+    ["fit", "{photo}", "--out", "o.exr", "--prior-weight", "nan"],
+])
+def test_nonfinite_numbers_in_options_are_usage_errors(capsys, sky, photo, tmp_path, monkeypatch, args):
+    monkeypatch.chdir(tmp_path)
+    args = [a.format(sky=sky, photo=photo) for a in args]
+    rc, _, err = cli(capsys, *args)
+    assert rc == 2 and len(err) == 1 and ("finite" in err[0] or "number" in err[0]), (args, err)
+    assert leftovers(tmp_path, [sky, photo]) == []
+
+
+def test_sizes_zero_and_negative_are_rejected_alike(capsys, sky, tmp_path):
+    msgs = []
+    for cmd in (["convert", sky, tmp_path / "o.exr", "--to", "cube"], ["irradiance", sky, tmp_path / "o.exr"]):
+        for size in ("0", "-1"):
+            rc, _, err = cli(capsys, *cmd, "--size", size)  # 0 silently meant "default" in convert
+            assert rc == 2 and len(err) == 1 and "positive integer" in err[0], (cmd, size, err)
+            msgs.append(err[0].replace(size, "N"))
+    assert len(set(msgs)) == 2  # 0 and -1 give the same message, per command
+    assert not (tmp_path / "o.exr").exists()
+
+
+def test_usage_errors_and_warnings_are_one_line(capsys, sky, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    rc, _, err = cli(capsys, "convert", sky, "o.exr", "--to", "cube", "--size", "abc")
+    assert rc == 2 and len(err) == 1 and "--size" in err[0] and "usage" not in err[0], err  # was a usage block
+    rc, _, err = cli(capsys, "convert", sky, "o.exr")
+    assert rc == 2 and len(err) == 1 and "--to" in err[0], err
+    rc, _, err = cli(capsys)
+    assert rc == 2 and len(err) == 1, err
+    from envmap_jax.io import write_image
+
+    grey = tmp_path / "grey.exr"
+    write_image(grey, np.full((8, 16, 1), 0.5, np.float32))
+    rgba = tmp_path / "rgba.exr"
+    write_image(rgba, np.concatenate([np.ones((8, 16, 3)), np.full((8, 16, 1), 0.5)], -1).astype(np.float32))
+    for path in (grey, rgba):
+        rc, _, err = cli(capsys, "convert", path, "o.exr", "--to", "cube", "--size", 2)
+        assert rc == 0, err
+        assert len(err) == 1 and err[0].startswith("envmap-jax convert: warning:"), err
+        assert ".py" not in err[0] and "UserWarning" not in err[0], err
+
+
+def test_info_on_a_fifo_does_not_hang(capsys, tmp_path):
+    import threading
+
+    fifo = tmp_path / "pipe.exr"
+    os.mkfifo(fifo)
+    result = {}
+    t = threading.Thread(target=lambda: result.update(rc=main(["info", str(fifo)])), daemon=True)
+    t.start()
+    t.join(60)
+    if t.is_alive():  # the reader blocks in open(): unblock it, then fail
+        with open(fifo, "wb"):
+            pass
+        t.join(10)
+        pytest.fail("info on a FIFO hung")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert result["rc"] == 2 and len(err) == 1 and "regular file" in err[0], err
+
+
+def test_convert_reads_mirror_ball_and_angular_images(capsys, sky, tmp_path, monkeypatch):
+    """``--from mirrorball|angular`` reads a probe (the error for a square image asks for
+    it); ``--sphere CX,CY,R`` crops the ball from a larger photo, ``--sphere auto`` finds it."""
+    from envmap_jax.io import write_image
+    from envmap_jax.maps.latlong import texel_solid_angles
+
+    monkeypatch.chdir(tmp_path)
+    n = 48
+    rc, _, err = cli(capsys, "convert", sky, "ball.exr", "--to", "mirrorball", "--size", n)
+    assert rc == 0, err
+    rc, _, err = cli(capsys, "convert", "ball.exr", "ll.exr", "--to", "latlong", "--size", 16)
+    assert rc == 2 and "--from mirrorball or --from angular" in err[0] and "layout=" not in err[0], err
+    # every option an error message suggests exists on that command
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.choices and "convert" in a.choices).choices["convert"]
+    assert "--from" in sub._option_string_actions
+    rc, _, err = cli(capsys, "convert", "ball.exr", "ll.exr", "--from", "mirrorball", "--to", "latlong", "--size", 16)
+    assert rc == 0, err
+    w = np.asarray(texel_solid_angles(16))[..., None]
+    energy = lambda p: float(np.sum(np.asarray(read_envmap(p).image) * w))
+    assert abs(energy("ll.exr") / energy(sky) - 1) < 0.05  # measured 0.6 % (the rim's resampling)
+    # the ball inside a larger photo, 10 px from the left and 6 px from the top
+    ball = np.asarray(read_envmap("ball.exr", layout="mirrorball").image)
+    big = np.zeros((n + 20, n + 30, 3), np.float32)
+    big[6:6 + n, 10:10 + n] = ball
+    write_image("photo.exr", big)
+    rc, _, err = cli(capsys, "convert", "photo.exr", "crop.exr", "--from", "mirrorball", "--to", "mirrorball",
+                     "--sphere", f"{10 + n / 2},{6 + n / 2},{n / 2}")
+    assert rc == 0, err
+    crop = np.asarray(read_envmap("crop.exr", layout="mirrorball").image)
+    assert crop.shape == ball.shape
+    np.testing.assert_allclose(crop, ball, rtol=2e-3, atol=2e-3)  # the same pixels (half-float rounding)
+    rc, _, err = cli(capsys, "convert", "photo.exr", "crop2.exr", "--from", "mirrorball", "--to", "mirrorball",
+                     "--sphere", "auto")
+    assert rc == 0, err
+    crop2 = np.asarray(read_envmap("crop2.exr", layout="mirrorball").image)
+    assert abs(crop2.shape[0] - n) <= 2  # the detected outline is the ball's
+    rc, _, err = cli(capsys, "convert", "photo.exr", "x.exr", "--from", "mirrorball", "--to", "cube")
+    assert rc == 2 and "--sphere" in err[0] and not os.path.exists("x.exr"), err
+    rc, _, err = cli(capsys, "convert", "photo.exr", "x.exr", "--from", "angular", "--to", "cube",
+                     "--sphere", "70,30,40")
+    assert rc == 2 and "reaches past" in err[0] and not os.path.exists("x.exr"), err
+
+
+def test_nonfinite_map_suggests_an_option_that_exists(capsys, tmp_path, monkeypatch):
+    import OpenImageIO as oiio
+
+    monkeypatch.chdir(tmp_path)
+    img = np.ones((8, 16, 3), np.float32)
+    img[2, 3, 1] = np.nan
+    out = oiio.ImageOutput.create("nan.exr")
+    out.open("nan.exr", oiio.ImageSpec(16, 8, 3, "float"))
+    out.write_image(img)
+    out.close()
+    rc, _, err = cli(capsys, "convert", "nan.exr", "o.exr", "--to", "cube", "--size", 2)
+    assert rc == 2 and "--nonfinite replace" in err[0] and "nonfinite=" not in err[0], err
+    rc, _, err = cli(capsys, "convert", "nan.exr", "o.exr", "--to", "cube", "--size", 2, "--nonfinite", "replace")
+    assert rc == 0 and np.isfinite(np.asarray(read_envmap("o.exr").faces)).all(), err
+    rc, _, err = cli(capsys, "irradiance", "nan.exr", "i.exr", "--size", 2, "--method", "sh")
+    assert rc == 2 and "--nonfinite replace" in err[0], err
+    # render has no such option: it names the convert call that makes a readable copy
+    rc, _, err = cli(capsys, "render", "nan.exr", "r.exr", "--object", "sphere", "--material", "mirror", "--size", "4,4")
+    assert rc == 2 and "envmap-jax convert" in err[0] and "nonfinite=" not in err[0], err
+
+
+@pytest.mark.slow
+def test_latin1_obj_renders(capsys, sky, tmp_path):
+    """An OBJ with a Latin-1 comment (trimesh needs charset_normalizer to read it)."""
+    obj = tmp_path / "tri.obj"
+    obj.write_bytes("# modèle café\nv -1 -1 0\nv 1 -1 0\nv 0 1 0\nf 1 2 3\n".encode("latin-1"))
+    rc, _, err = cli(capsys, "render", sky, tmp_path / "tri.exr", "--object", obj, "--material", "diffuse:0.8",
+                     "--size", "8,8", "--spp", 1)
+    assert rc == 0, err
+    from envmap_jax.io import read_image
+
+    img = read_image(tmp_path / "tri.exr")[0]
+    assert img.shape == (8, 8, 3) and img[4, 4].max() > 0 and np.isfinite(img).all()
+
+
+@pytest.mark.slow
+def test_sigterm_removes_partial_files(sky, tmp_path):
+    """TERM while a large map is being written: the temporary is removed (as on INT), the
+    status is 128 + 15, and nothing is left in the folder."""
+    import signal
+    import time
+
+    out = tmp_path / "big.exr"
+    p = subprocess.Popen(CLI + ["convert", str(sky), str(out), "--to", "latlong", "--size", "2048"],
+                         stderr=subprocess.PIPE, text=True)
+    seen = False
+    deadline = time.time() + 300
+    while p.poll() is None and time.time() < deadline:
+        if any(".partial" in f for f in os.listdir(tmp_path)):
+            seen = True
+            p.send_signal(signal.SIGTERM)
+            break
+        time.sleep(0.002)
+    rc = p.wait(timeout=300)
+    err = p.stderr.read()
+    assert seen, ("the partial file was never seen", rc, err)
+    assert rc == 128 + signal.SIGTERM and "interrupted" in err, (rc, err)
+    assert leftovers(tmp_path, [sky]) == []
