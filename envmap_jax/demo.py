@@ -18,7 +18,17 @@ import os
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+
+from . import io
+from .inverse import ProbeView, SphereCircle, fit_probe, parse_ball, photo_from_array, sample_geometry
+from .lighting import eval_irradiance_model, irradiance, irradiance_auto
+from .maps import CubeMap, procedural_sky, to_cube
+from .maps.cubemap import texel_directions
+from .maps.procedural import default_sky, sky_radiance
+from .render import render
+from .testing import encode_srgb
 
 
 def _rel_errors(est, ref) -> tuple[float, float]:
@@ -34,16 +44,70 @@ def _timed(f, *args, **kw):
     return out, time.perf_counter() - t0
 
 
-def run_demo(out: str = "demo_out") -> dict:
-    from . import io
-    from .lighting import irradiance, irradiance_auto
-    from .maps import procedural_sky, to_cube
-    from .maps.cubemap import texel_directions
-    from .inverse import demo_fit
-    from .lighting import eval_irradiance_model
-    from .maps import CubeMap
-    from .render import render
+def demo_fit(size: int = 256, face: int = 16, noise: float = 0.01, seed: int = 0, fov: float = 20.0,
+             out: str | None = None) -> dict:
+    """The whole pipeline on the built-in procedural scene (no inverse crime).
 
+    A ``size`` x ``size`` 8-bit sRGB photo of a chrome ball (perspective, ``fov``) is
+    rendered from the *analytic* scene (:func:`~envmap_jax.maps.procedural.sky_radiance`,
+    4 x 4 samples per pixel, Mitsuba's Cr Fresnel), with Gaussian noise of ``noise``
+    (code units) and clipping at 1 (the sun and lamps saturate). It is then detected, fitted
+    (face ``face``) and compared with the area-correct rasterisation of the same scene over
+    the texels the photo sees. Returns a dict of errors and the fit report. With ``out``
+    (a folder), also writes the photo (``fit_photo.png``), the fitted map, the true map,
+    the uncertainty map (cube EXRs) and the residual image there.
+    """
+    t0 = time.perf_counter()
+    sky = default_sky()
+    ball = parse_ball("chrome")
+    r_img = 0.42 * size
+    view = ProbeView(size, size, SphereCircle(size / 2, size / 2, r_img), fov)
+    k = 4
+    offs = (np.arange(k) + 0.5) / k
+    ox, oy = np.meshgrid(offs, offs)
+    jj, ii = np.meshgrid(np.arange(size), np.arange(size))
+    xs = jj[..., None] + ox.ravel()
+    ys = ii[..., None] + oy.ravel()
+    geo = sample_geometry(view, xs, ys)
+    dirs = np.asarray(geo.dirs, np.float64)
+    rad = sky_radiance(sky, dirs) * np.asarray(ball.reflectance(geo.cos), np.float64)
+    # Background: a dim grey wall so the outline has contrast.
+    rad = np.where(np.asarray(geo.hit)[..., None], rad, 0.05)
+    img = rad.mean(axis=2)
+    exposure = 0.25 / float(np.median(img[img > 0.06]))
+    rng = np.random.default_rng(seed)
+    enc = np.asarray(encode_srgb(img * exposure))
+    code = np.clip(np.round((enc + noise * rng.standard_normal(enc.shape)) * 255.0) / 255.0, 0.0, 1.0)
+    photo = photo_from_array(code, hdr=False, source="demo")
+    res = fit_probe(photo, size=face, fov=fov, ball=ball, model_error=0.02)
+    truth = np.asarray(procedural_sky(face, sky=sky).faces, np.float64) * exposure
+    est = np.asarray(res.map.faces, np.float64)
+    std = np.asarray(res.uncertainty.faces, np.float64)
+    # Texels the photo determines: posterior std well below the map's scale.
+    seen = std < 0.1 * np.median(truth)
+    bright = truth > 0.9  # saturated in the photo: only a lower bound is known
+    ok = seen & ~bright
+    rel = np.abs(est - truth)[ok] / truth[ok]
+    log_rmse = float(np.sqrt(np.mean(np.square(np.log(est[ok] + 1e-6) - np.log(truth[ok] + 1e-6)))))
+    unseen_ratio = float(np.median(std[~seen]) / np.median(std[seen])) if (~seen).any() and seen.any() else None
+    if out is not None:
+        io.write_image(os.path.join(out, "fit_photo.png"), io.srgb_to_linear(code))
+        io.write_envmap(os.path.join(out, "fit_map.exr"), res.map, layout="cube")
+        io.write_envmap(os.path.join(out, "fit_truth.exr"), CubeMap(jnp.asarray(truth, jnp.float32)), layout="cube")
+        io.write_envmap(os.path.join(out, "fit_uncertainty.exr"), res.uncertainty, layout="cube")
+        io.write_image(os.path.join(out, "fit_residual.exr"), np.nan_to_num(np.asarray(res.residual), nan=0.0))
+    return {
+        "photo": [size, size], "face_size": face, "seen_fraction": float(seen.mean()),
+        "median_relative_error": float(np.median(rel)), "p90_relative_error": float(np.percentile(rel, 90)),
+        "log_rmse": log_rmse, "saturated_texels_lower_bound_ok": float(np.mean(est[bright & seen] >= 0.5)) if (bright & seen).any() else None,
+        "unseen_std_over_seen_std": unseen_ratio, "prior_weight": res.report["prior_weight"]["value"],
+        "prior_weight_rule": res.report["prior_weight"]["rule"],
+        "iterations": res.report["solve"]["iterations"], "time_s": time.perf_counter() - t0,
+        "detected_sphere": res.report["sphere"],
+    }
+
+
+def run_demo(out: str = "demo_out") -> dict:
     os.makedirs(out, exist_ok=True)
     summary: dict = {}
     t_all = time.perf_counter()

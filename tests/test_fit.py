@@ -10,8 +10,10 @@ from envmap_jax.errors import ConvergenceError, PhotoError
 from envmap_jax.maps.cubemap import texel_directions
 from envmap_jax.lighting.irradiance import irradiance
 from envmap_jax.maps.procedural import procedural_sky
-from envmap_jax.inverse import fit as F
-from envmap_jax.inverse.model import ProbeView, SphereCircle, ball_samples, parse_ball, render_samples
+from envmap_jax import inverse as F
+from envmap_jax.inverse import problem as P
+from envmap_jax.inverse import solve as S
+from envmap_jax.inverse import ProbeView, SphereCircle, ball_samples, parse_ball, render_samples
 from envmap_jax.inverse.photo import Photo
 
 
@@ -153,7 +155,7 @@ def test_fit_probe_bad_input():
 
 
 def _analytic_photo(sky, w, fov, **kw):
-    from envmap_jax.inverse.evaluate import analytic_probe_photo
+    from envmap_jax.testing import analytic_probe_photo
 
     return analytic_probe_photo(sky, w, fov, **kw)
 
@@ -212,8 +214,8 @@ def test_fit_probe_rough_ball_chooses_face_and_working_size():
     lobe samples the fit uses; the rough-ball model against Mitsuba is in test_glossy),
     the default sky without its sun (a 0.27-degree sun's highlight is as small as the
     lobe, and it is what a face-8 map cannot hold: chi^2 / N 11.9 with it)."""
-    from envmap_jax.inverse import evaluate as E
-    from envmap_jax.inverse.glossy import glossy_face_size
+    from envmap_jax import testing as E
+    from envmap_jax.inverse import glossy_face_size
     from envmap_jax.inverse.photo import photo_from_array
 
     w, fov = 192, 20.0

@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from envmap_jax.inverse import evaluate as E
+from envmap_jax import testing as E
+from envmap_jax.inverse.resolution import texel_window
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "envmaps" / "polyhaven_1k"
 FOV, FILL = 20.0, 0.85
@@ -57,7 +58,7 @@ def _fit(truth, photo_size, spp, ldr=False, loss="l2"):
         photo = photo_from_array(code.astype(np.float32), hdr=False)
     else:
         photo = photo_from_array(hdr.astype(np.float32), hdr=True)
-    photo = E.with_local_sigma(photo, 0.02, E.texel_window(circle[2], face))
+    photo = E.with_local_sigma(photo, 0.02, texel_window(circle[2], face))
     fit = fit_probe(photo, size=face, sphere="auto" if ldr else circle, fov=FOV, ball="chrome", model_error=0.0, loss=loss)
     return fit, circle
 

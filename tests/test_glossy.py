@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from envmap_jax.errors import MaterialError
-from envmap_jax.inverse import evaluate as E
-from envmap_jax.inverse import glossy as G
-from envmap_jax.inverse.model import (
+from envmap_jax import testing as E
+from envmap_jax.inverse import lobes, resolution, roughness
+from envmap_jax.inverse import (
     Ball, ProbeView, SphereCircle, apply_operator, ball_samples, parse_ball, probe_operator,
 )
 from envmap_jax.render.shading import CONDUCTOR_PRESETS
@@ -229,12 +229,12 @@ def test_grazing_and_below_horizon_samples_are_finite_with_zero_weight():
     measured 0.21 at r = 1 for chrome seen along the normal)."""
     n = jnp.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.6, 0.0, 0.8]], jnp.float32)
     v = jnp.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]], jnp.float32)  # grazing, normal, grazing
-    pts = jnp.asarray(G.lobe_points(np.arange(3), 1, 256)[:, 0], jnp.float32)
+    pts = jnp.asarray(lobes.lobe_points(np.arange(3), 1, 256)[:, 0], jnp.float32)
     ball = parse_ball("chrome")
     albedo = []
     for rough in (0.05, 0.5, 1.0):
-        lobe = G.sample_lobe(n, v, rough * rough, pts)
-        w = np.asarray(G.lobe_weights(ball.with_roughness(rough), lobe.cos_vh, lobe.cos_l))
+        lobe = lobes.sample_lobe(n, v, rough * rough, pts)
+        w = np.asarray(lobes.lobe_weights(ball.with_roughness(rough), lobe.cos_vh, lobe.cos_l))
         assert np.all(np.isfinite(np.asarray(lobe.dirs))) and np.all(np.isfinite(w))
         assert np.all(w >= 0)
         below = np.asarray(lobe.cos_l) <= 0
@@ -254,35 +254,35 @@ def test_lobe_transfer_function_is_the_bandwidth_rule():
 
     rough = 0.2
     a = rough * rough
-    pts = jnp.asarray(G.lobe_points(np.arange(1), 1, 16384)[:, 0], jnp.float32)
+    pts = jnp.asarray(lobes.lobe_points(np.arange(1), 1, 16384)[:, 0], jnp.float32)
     z = jnp.array([[0.0, 0.0, 1.0]], jnp.float32)
-    lobe = G.sample_lobe(z, z, a, pts)
-    w = np.asarray(G.lobe_weights(parse_ball("mirror").with_roughness(rough), lobe.cos_vh, lobe.cos_l))[0, :, 0]
+    lobe = lobes.sample_lobe(z, z, a, pts)
+    w = np.asarray(lobes.lobe_weights(parse_ball("mirror").with_roughness(rough), lobe.cos_vh, lobe.cos_l))[0, :, 0]
     cos = np.asarray(lobe.dirs, np.float64)[0, :, 2]
     for deg in (4, 8, 16, 32):
         gain = float(np.sum(w * eval_legendre(deg, cos)) / np.sum(w))
         x = 2.0 * a * (deg + 0.5)
         assert abs(gain - x * k1(x)) < 0.02, (deg, gain, x * k1(x))
     # and at the face the rule gives, the Nyquist gain is the rule's attenuation (0.1) or less
-    s = G.glossy_face_size(rough)
+    s = resolution.glossy_face_size(rough)
     x = 4.0 * a * s
     assert s == 16 and x * k1(x) >= 0.1 and (2 * x) * k1(2 * x) < 0.1
 
 
 def test_glossy_face_size_rule():
-    assert [G.glossy_face_size(r) for r in (0.1, 0.2, 0.3, 0.4)] == [64, 16, 8, 4]
-    assert G.glossy_face_size(0.0) == 256  # a mirror: no bandwidth limit
-    assert G.glossy_face_size(0.9) == 4  # floor
-    sizes = [G.glossy_face_size(r) for r in np.linspace(0.0, 1.0, 41)]
+    assert [resolution.glossy_face_size(r) for r in (0.1, 0.2, 0.3, 0.4)] == [64, 16, 8, 4]
+    assert resolution.glossy_face_size(0.0) == 256  # a mirror: no bandwidth limit
+    assert resolution.glossy_face_size(0.9) == 4  # floor
+    sizes = [resolution.glossy_face_size(r) for r in np.linspace(0.0, 1.0, 41)]
     assert all(a >= b for a, b in zip(sizes, sizes[1:]))
     # the pixel rule wins for a small photo, the lobe for a blurry ball
-    assert G.glossy_face_size(0.1, num_pixels=3000) == 4  # 8 texels a side need 6 * 8^2 * 8 = 3072 pixels
-    assert G.glossy_face_size(0.1, num_pixels=3100) == 8
-    assert G.glossy_face_size(0.4, num_pixels=10**6) == 4
+    assert resolution.glossy_face_size(0.1, num_pixels=3000) == 4  # 8 texels a side need 6 * 8^2 * 8 = 3072 pixels
+    assert resolution.glossy_face_size(0.1, num_pixels=3100) == 8
+    assert resolution.glossy_face_size(0.4, num_pixels=10**6) == 4
     with pytest.raises(MaterialError):
-        G.glossy_face_size(-0.1)
+        resolution.glossy_face_size(-0.1)
     with pytest.raises(MaterialError):
-        G.glossy_face_size(float("nan"))
+        resolution.glossy_face_size(float("nan"))
 
 
 def test_default_lobe_samples_keep_the_operator_accurate(shared_data):
@@ -298,7 +298,7 @@ def test_default_lobe_samples_keep_the_operator_accurate(shared_data):
     for rough, m in ((0.2, 32), (0.4, 64)):
         ball = parse_ball(f"chrome:{rough}")
         default = ball_samples(view, ball, spp=2, face_size=8)
-        assert G.default_lobe_samples(rough, 8, 4) == default.dirs.shape[1] // 4 == m
+        assert resolution.default_lobe_samples(rough, 8, 4) == default.dirs.shape[1] // 4 == m
         ref = ball_samples(view, ball, spp=2, lobe_samples=256)
         a = np.asarray(apply_operator(probe_operator(default, 8), cube.faces))
         b = np.asarray(apply_operator(probe_operator(ref, 8), cube.faces))
@@ -390,9 +390,9 @@ def test_fit_probe_with_a_rough_ball_from_mitsuba(shared_data):
     size, rough = 96, 0.3
     hdr, circle = E.mitsuba_probe_photo(truth, "chrome", size, FOV, FILL, 256, roughness=rough)
     num_pixels = ball_samples(ProbeView(size, size, SphereCircle(*circle), FOV), "chrome", spp=1, margin=0.5).num_pixels
-    face = G.glossy_face_size(rough, num_pixels)
+    face = resolution.glossy_face_size(rough, num_pixels)
     assert face == 8
-    photo = E.with_local_sigma(photo_from_array(hdr.astype(np.float32), hdr=True), 0.02, E.texel_window(circle[2], face))
+    photo = E.with_local_sigma(photo_from_array(hdr.astype(np.float32), hdr=True), 0.02, resolution.texel_window(circle[2], face))
     camera = look_at((0.0, 0.0, E.probe_camera_distance(FOV, FILL)), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), FOV)
     mats = {"diffuse": "diffuse:0.8"}
     true_env = LatLong(jnp.asarray(truth, jnp.float32))
@@ -474,9 +474,9 @@ def test_ball_roughness_is_checked():
     assert Ball(z, z, jnp.ones(3), "mirror", "mirror", 1.0).alpha == 1.0
     view = _view(48)  # the operator test's view and sampling: its compiled geometry is reused
     with pytest.raises(MaterialError):
-        G.fit_roughness(np.ones((48, 48, 3)), view, bounds=(0.5, 0.2))
+        roughness.fit_roughness(np.ones((48, 48, 3)), view, bounds=(0.5, 0.2))
     with pytest.raises(MaterialError):
-        G.fit_roughness(np.ones((48, 48, 3)), view, bounds=(0.0, 0.5))
+        roughness.fit_roughness(np.ones((48, 48, 3)), view, bounds=(0.0, 0.5))
     with pytest.raises(ValueError):
         ball_samples(view, "chrome:0.3", lobe_samples=0)
 
@@ -509,7 +509,7 @@ def test_nonnegative_qp_matches_bounded_least_squares():
     ref = lsq_linear(chol.T, np.linalg.solve(chol, rhs), bounds=(0.0, np.inf), method="bvls", tol=1e-12).x
     assert (ref == 0).sum() > 10
     for start in (None, rng.uniform(size=60) > 0.5):
-        x, free, _ = G._nonnegative_qp(normal, rhs, start)
+        x, free, _ = roughness.nonnegative_qp(normal, rhs, start)
         assert np.all(x >= 0) and np.array_equal(free, x > 0)
         np.testing.assert_allclose(x, ref, atol=1e-8 * np.abs(ref).max())
 
@@ -518,7 +518,7 @@ def test_coarse_map_misfit_is_fit_maps_objective():
     """The exact solve of coarse_map_misfit minimises the objective fit_map minimises (l2
     loss, the same fixed prior weight, no positivity): its objective is no higher than
     fit_map's (CG-converged) and the data misfits agree."""
-    from envmap_jax.inverse.fit import ProbeData, edge_differences, fit_map, make_problem
+    from envmap_jax.inverse import ProbeData, edge_differences, fit_map, make_problem
     from envmap_jax.maps.procedural import procedural_sky
 
     view = _view(48)  # the quadrature tests' view and sampling (spp 1): compiled once
@@ -533,11 +533,11 @@ def test_coarse_map_misfit_is_fit_maps_objective():
         r = (apply_operator(prob.op, x) - prob.value) / prob.sigma
         return float(jnp.sum(r * r) + lam * jnp.sum(jnp.square(edge_differences(x) / prob.map_scale)))
 
-    ours = G.coarse_map_misfit(prob, lam, positive=False)
+    ours = roughness.coarse_map_misfit(prob, lam, positive=False)
     theirs = fit_map(prob, prior_weight=lam, loss="l2", positivity=False, cg_steps=300, cg_rtol=1e-6, max_steps=20)
     assert objective(ours.map) <= objective(theirs.cube.faces) * (1 + 1e-4)
     assert ours.misfit == pytest.approx(theirs.chi2 / theirs.num_data, rel=2e-2)
-    pos = G.coarse_map_misfit(prob, lam, positive=True)
+    pos = roughness.coarse_map_misfit(prob, lam, positive=True)
     assert np.all(pos.map >= 0) and objective(pos.map) >= objective(ours.map) * (1 - 1e-6)
 
 
@@ -572,7 +572,7 @@ def test_fit_roughness_recovers_the_roughness(shared_data, source, rough):
         img, _ = E.mitsuba_probe_photo(truth, "chrome", 64, FOV, FILL, 512, roughness=rough)
     else:
         img = _model_photo(truth, view, rough)
-    res = G.fit_roughness(img, view, "chrome", grid=6, refine=3)
+    res = roughness.fit_roughness(img, view, "chrome", grid=6, refine=3)
     print(source, rough, "->", res.roughness, f"{res.evaluations} evaluations, {res.time_s:.1f} s",
           np.round(res.curve, 3).tolist())
     assert abs(res.roughness / rough - 1.0) < 0.15

@@ -7,7 +7,7 @@ import pytest
 
 from envmap_jax.errors import MaterialError
 from envmap_jax.maps.cubemap import CubeMap
-from envmap_jax.inverse.model import (
+from envmap_jax.inverse import (
     ProbeView, SphereCircle, apply_operator, ball_samples, choose_cube_size, parse_ball, probe_operator,
     render_samples, sample_geometry, sphere_from_rim,
 )

@@ -18,9 +18,12 @@ import numpy as np
 import pytest
 
 from envmap_jax.errors import CameraError, PhotoError
-from envmap_jax.inverse import evaluate as E
+from envmap_jax import testing as E
+from envmap_jax.inverse import alignment as AL
 from envmap_jax.inverse import multiview as MV
-from envmap_jax.inverse.model import ProbeView, SphereCircle, parse_ball, render_samples, sample_geometry
+from envmap_jax.inverse import rotations as ROT
+from envmap_jax.inverse import solvers
+from envmap_jax.inverse import ProbeView, SphereCircle, parse_ball, render_samples, sample_geometry
 from envmap_jax.inverse.photo import Photo, photo_from_array
 from envmap_jax.maps.cubemap import texel_directions
 from envmap_jax.maps.procedural import DiscLight, ProceduralSky, default_sky, procedural_sky, sky_radiance
@@ -106,14 +109,14 @@ def test_axis_angle_round_trip_and_smooth_at_identity():
     for angle in (0.0, 1e-6, 0.3, 2.0, math.pi - 1e-3, math.pi):
         axis = rng.normal(size=3)
         w = angle * axis / np.linalg.norm(axis)
-        r = np.asarray(MV.rotation_from_axis_angle(jnp.asarray(w, jnp.float32)), np.float64)
+        r = np.asarray(ROT.rotation_from_axis_angle(jnp.asarray(w, jnp.float32)), np.float64)
         assert np.allclose(r.T @ r, np.eye(3), atol=1e-5) and np.linalg.det(r) > 0
-        assert abs(MV.rotation_angle_deg(r) - math.degrees(angle)) < 1e-2
-        w2 = MV.axis_angle_from_rotation(r)
-        r2 = np.asarray(MV.rotation_from_axis_angle(jnp.asarray(w2, jnp.float32)), np.float64)
-        assert MV.rotation_angle_deg(r, r2) < 0.02
+        assert abs(ROT.rotation_angle_deg(r) - math.degrees(angle)) < 1e-2
+        w2 = ROT.axis_angle_from_rotation(r)
+        r2 = np.asarray(ROT.rotation_from_axis_angle(jnp.asarray(w2, jnp.float32)), np.float64)
+        assert ROT.rotation_angle_deg(r, r2) < 0.02
     # At w = 0 the derivative is exact (no NaN): d exp([w]_x) / dw_k = [e_k]_x.
-    jac = jax.jacfwd(MV.rotation_from_axis_angle)(jnp.zeros(3))
+    jac = jax.jacfwd(ROT.rotation_from_axis_angle)(jnp.zeros(3))
     for k in range(3):
         e = np.zeros(3)
         e[k] = 1.0
@@ -122,12 +125,12 @@ def test_axis_angle_round_trip_and_smooth_at_identity():
 
 
 def test_so3_grid_covers_the_rotations():
-    grid = MV.so3_grid(4096)
+    grid = ROT.so3_grid(4096)
     assert np.allclose(np.einsum("nji,njk->nik", grid, grid), np.eye(3), atol=1e-9)
     rng = np.random.default_rng(1)
     q = rng.normal(size=(300, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    probes = MV._quaternion_matrices(q)
+    probes = ROT.quaternion_matrices(q)
     cos = (np.einsum("pij,nij->pn", probes, grid) - 1.0) / 2.0  # trace(P^T G) = 1 + 2 cos(angle)
     nearest = np.degrees(np.arccos(np.clip(cos.max(axis=1), -1, 1)))
     # (6 pi / n)^(1/3) = 9.5 degrees typical; measured: median 7.4, max 11.8 degrees.
@@ -135,15 +138,15 @@ def test_so3_grid_covers_the_rotations():
 
 
 def test_check_rotation_rejects_what_is_not_one():
-    assert np.allclose(MV.check_rotation(R_TRUE), R_TRUE, atol=1e-9)
+    assert np.allclose(ROT.check_rotation(R_TRUE), R_TRUE, atol=1e-9)
     with pytest.raises(CameraError, match="reflection"):
-        MV.check_rotation(np.diag([1.0, 1.0, -1.0]))
+        ROT.check_rotation(np.diag([1.0, 1.0, -1.0]))
     with pytest.raises(CameraError, match="orthogonal"):
-        MV.check_rotation(1.1 * np.eye(3))
+        ROT.check_rotation(1.1 * np.eye(3))
     with pytest.raises(CameraError, match="shape"):
-        MV.check_rotation(np.eye(4))
+        ROT.check_rotation(np.eye(4))
     with pytest.raises(CameraError, match="NaN"):
-        MV.check_rotation(np.full((3, 3), np.nan))
+        ROT.check_rotation(np.full((3, 3), np.nan))
 
 
 # --------------------------------------------------------------------------------------
@@ -151,7 +154,7 @@ def test_check_rotation_rejects_what_is_not_one():
 
 
 def test_estimated_rotation_and_exposure(estimated):
-    err = MV.rotation_angle_deg(estimated.rotations[1], R_TRUE)
+    err = ROT.rotation_angle_deg(estimated.rotations[1], R_TRUE)
     exp_err = abs(estimated.exposures[1] / EXPOSURE_1 - 1.0)
     rep = estimated.report
     print("rotation error (deg)", err, "exposure", estimated.exposures[1], "time", rep["time_s"])
@@ -160,7 +163,7 @@ def test_estimated_rotation_and_exposure(estimated):
     assert estimated.exposures[0] == 1.0 and np.allclose(estimated.rotations[0], np.eye(3))
     pv = rep["per_view"][1]
     assert pv["rotation_source"] == "estimated" and pv["exposure_source"] == "estimated"
-    assert abs(pv["rotation_angle_deg"] - MV.rotation_angle_deg(R_TRUE)) < 0.5
+    assert abs(pv["rotation_angle_deg"] - ROT.rotation_angle_deg(R_TRUE)) < 0.5
     assert pv["search"]["grid_candidates"] == 4096 and pv["stages"][-1]["overlap"] > 0.5
     assert pv["stages"][-1]["last_change_deg"] < 0.05
 
@@ -240,24 +243,24 @@ def test_refine_recovers_a_same_model_rotation_and_its_jacobian_is_exact():
     image = np.zeros((SIZE, SIZE, 3))
     image.reshape(-1, 3)[np.asarray(smp.pixel)] = y
     photo = photo_from_array(image.astype(np.float32), hdr=True, noise=1e-4)
-    rows = MV.view_rows(smp, photo)
-    ref = MV.ReferenceMap(cube, np.ones((6, FACE, FACE, 3), bool), np.zeros((6, FACE, FACE, 3), bool))
+    rows = AL.view_rows(smp, photo)
+    ref = AL.ReferenceMap(cube, np.ones((6, FACE, FACE, 3), bool), np.zeros((6, FACE, FACE, 3), bool))
     start = R_TRUE @ np.asarray(rotation_matrix(6.0, 4.0, -3.0), np.float64)
-    est = MV.refine_rotation(rows, ref, start)
-    assert MV.rotation_angle_deg(est.rotation, R_TRUE) < 0.02  # measured 0.00
+    est = AL.refine_rotation(rows, ref, start)
+    assert ROT.rotation_angle_deg(est.rotation, R_TRUE) < 0.02  # measured 0.00
     assert abs(est.exposure / 0.7 - 1.0) < 1e-3
     # The Jacobian used by the LM steps against float64 central differences.
-    r = MV._reference(ref)
-    overlap = MV._model_and_overlap(jnp.asarray(start, jnp.float32), rows, r)[1]
-    args = MV._RefineArgs(rows, r, jnp.asarray(start, jnp.float32), overlap.any.astype(jnp.float32), overlap.lower)
-    cfg = MV._MisfitConfig()
+    r = AL._reference(ref)
+    overlap = AL._model_and_overlap(jnp.asarray(start, jnp.float32), rows, r)[1]
+    args = AL._RefineArgs(rows, r, jnp.asarray(start, jnp.float32), overlap.any.astype(jnp.float32), overlap.lower)
+    cfg = AL._MisfitConfig()
     p0 = jnp.asarray([0.0, 0.0, 0.0, math.log(0.7)], jnp.float32)
-    fn = lambda p: MV._refine_residuals(p, args, cfg)  # noqa: E731
+    fn = lambda p: AL._refine_residuals(p, args, cfg)  # noqa: E731
     import lineax as lx
 
     def columns(p):
         op = lx.FunctionLinearOperator(jax.linearize(fn, p)[1], jax.eval_shape(lambda: p))
-        return MV.SmallDenseLeastSquares().init(op, {})[0]
+        return solvers.SmallDenseLeastSquares().init(op, {})[0]
 
     cols = np.asarray(jax.jit(columns)(p0), np.float64)
     eager = np.stack([np.asarray(jax.jvp(fn, (p0,), (jnp.eye(4)[k],))[1], np.float64).ravel() for k in range(4)])
@@ -303,9 +306,9 @@ def test_views_without_overlap_raise(scene):
     xx = np.arange(SIZE)[None, :, None] + 0.5
     keep = np.broadcast_to(xx - c.cx > 0.8 * c.r, p0.linear.shape)
     clipped = Photo(p0.linear, p0.sigma, jnp.asarray(~keep), p0.exposure_time, p0.hdr, "mostly clipped")
-    with pytest.raises(MV.ViewOverlapError, match="shares too few directions"):
+    with pytest.raises(AL.ViewOverlapError, match="shares too few directions"):
         MV.fit_views(views, [clipped, photos[1]], size=FACE, prior_weight=1e-2)
-    with pytest.raises(MV.ViewOverlapError, match="needed to estimate its exposure"):
+    with pytest.raises(AL.ViewOverlapError, match="needed to estimate its exposure"):
         MV.fit_views(views, [clipped, photos[1]], size=FACE, prior_weight=1e-2, rotations=[None, R_TRUE])
 
 
@@ -352,7 +355,7 @@ def test_mitsuba_two_views_of_a_real_map(shared_data):
     photos = [render(mi.ScalarTransform4f()), render(turn)]
     view = _view()
     fit = MV.fit_views([view, view], photos, "chrome", size=FACE, prior_weight=1e-2, uncertainty=False)
-    err = MV.rotation_angle_deg(fit.rotations[1], q.T)
+    err = ROT.rotation_angle_deg(fit.rotations[1], q.T)
     print("Mitsuba potsdamer_platz: rotation error (deg)", err, "exposure", fit.exposures[1], fit.report["time_s"])
     assert err < 0.5  # measured 0.05 degrees
     assert abs(fit.exposures[1] - 1.0) < 0.01  # same exposure: measured 0.07 %

@@ -18,8 +18,8 @@ from scipy import integrate
 
 from envmap_jax.errors import NonFiniteError, ShapeError
 from envmap_jax.inverse import parametric as PM
-from envmap_jax.inverse.fit import ProbeData
-from envmap_jax.inverse.model import ProbeView, SphereCircle, ball_samples, parse_ball
+from envmap_jax.inverse import ProbeData
+from envmap_jax.inverse import ProbeView, SphereCircle, ball_samples, parse_ball
 from envmap_jax.lighting.sh import sh_eval
 from envmap_jax.maps import cubemap as cm
 from envmap_jax.maps.procedural import ProceduralSky, default_sky, sky_radiance
@@ -110,7 +110,7 @@ def test_to_cube_area_correct_and_power_conserving():
     env = _env(sh, [SUN_DIR, mu_b], [sharp, broad], [[3e5, 2.9e5, 2.5e5], [4.0, 2.0, 1.0]])
     size = 8
     cube = np.asarray(PM.to_cube(env, size).faces, np.float64)
-    omega = cm._solid_angles_np(size)
+    omega = np.asarray(cm.texel_solid_angles(size), np.float64)
     power = np.einsum("fij,fijc->c", omega, cube)
     ref = np.sqrt(4 * np.pi) * sh[0] + np.asarray(PM.light_power(env), np.float64).sum(axis=0)
     np.testing.assert_allclose(power, ref, rtol=1e-3)  # the 1e-3 (measured ~1e-6)

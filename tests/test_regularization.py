@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
 
-from envmap_jax.inverse import fit as F
-from envmap_jax.inverse.model import ProbeView, SphereCircle, ball_samples, parse_ball, render_samples
-from envmap_jax.inverse.regularization import gcv_curve, gcv_prior_weight
-from envmap_jax.inverse.uncertainty import linearize_problem
+from envmap_jax import inverse as F
+from envmap_jax.inverse import ProbeView, SphereCircle, ball_samples, parse_ball, render_samples
+from envmap_jax.inverse.prior_weight import gcv_curve, gcv_prior_weight
+from envmap_jax.inverse.problem import linearize_problem
 from envmap_jax.maps.procedural import procedural_sky
 
 
@@ -94,7 +94,7 @@ def test_auto_when_discrepancy_is_unreachable_and_the_misfit_rule():
     """A model error the noise does not describe (the noise given 10x too small):
     chi^2 / N cannot reach 1; ``auto`` says so and keeps the smallest weight, ``misfit``
     takes the largest weight within one chi^2 standard deviation of the best fit."""
-    from envmap_jax.inverse.regularization import misfit_prior_weight
+    from envmap_jax.inverse.prior_weight import misfit_prior_weight
 
     _, prob = _problem(64, 8, 0.02)
     small = prob._replace(sigma=prob.sigma * 0.1, h_data=prob.h_data * 100.0)

@@ -7,8 +7,8 @@ import numpy as np
 
 from envmap_jax.maps.cubemap import CubeMap, texel_directions
 from envmap_jax.maps.procedural import procedural_sky
-from envmap_jax.inverse import fit as F
-from envmap_jax.inverse.model import ProbeView, SphereCircle, ball_samples, parse_ball, render_samples
+from envmap_jax import inverse as F
+from envmap_jax.inverse import ProbeView, SphereCircle, ball_samples, parse_ball, render_samples
 from envmap_jax.inverse.uncertainty import posterior_std
 
 

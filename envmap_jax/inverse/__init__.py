@@ -1,65 +1,93 @@
-"""inverse stage (see DESIGN.md): environment maps from photos of a shiny ball.
+"""The inverse stage: environment maps from photos of a shiny ball.
 
-photo (load, linearise, censor clipped pixels, merge brackets) -> detect (find the ball)
--> model (the photo as a linear function of the cube texels; glossy: GGX lobes as samples)
--> fit (optimistix Gauss-Newton / Levenberg-Marquardt, matrix-free; or parametric: SH plus
-spherical-Gaussian lights chosen by BIC; multiview: several views with estimated rotations
-and exposures) -> uncertainty (per-texel posterior std).
+Modules, each depending only on those listed before it (and on ``maps``, ``lighting``,
+``render``):
+
+* ``photo`` (load, linearise, censor clipped pixels, merge brackets), ``model`` (the
+  ball's outline, material and view; where each pixel looks), ``resolution`` (map sizes
+  the data support), ``solvers`` (linear solvers and the optimistix solver factory),
+  ``rotations``;
+* ``detect`` (find the ball), ``lobes`` (GGX lobe samples of a rough ball);
+* ``samples`` (the ball's pixels and their sub-samples), ``operator`` (the sparse photo
+  operator and the texel graph), ``data`` (values, noise, censoring);
+* ``problem`` (residuals, priors, losses; the linearised normal equations);
+* ``uncertainty`` (posterior std), ``prior_weight`` (discrepancy, GCV, misfit rules),
+  ``roughness`` (a glossy ball's roughness), ``alignment`` (a view's rotation and
+  exposure against a reference map), ``parametric`` (SH plus spherical-Gaussian lights);
+* ``solve`` (``fit_map``: one map at a fixed or chosen prior weight);
+* ``multiview`` (``fit_views``: several views in one map);
+* ``pipeline`` (``fit_probe``: photos -> map, uncertainty, report).
+
+``config`` (:class:`FitConfig`, the defaults of every layer) and ``report``
+(:class:`FitReport`) are leaves.
 """
 
-from .detect import SphereDetection, detect_sphere
-from .fit import (
-    FitResult,
-    MapFit,
-    ProbeData,
-    RelativeCG,
-    demo_fit,
-    edge_differences,
-    edge_pairs,
-    fit_map,
-    fit_probe,
-    make_problem,
-    robust_residual,
-)
-from .model import (
-    Ball,
-    ProbeOperator,
-    ProbeSamples,
-    ProbeView,
-    SphereCircle,
-    apply_operator,
-    ball_samples,
-    choose_cube_size,
-    parse_ball,
-    probe_operator,
-    render_probe,
-    render_samples,
-    sample_geometry,
-    sphere_from_rim,
-)
-from .glossy import RoughnessFit, fit_roughness, glossy_face_size, glossy_samples
-from .multiview import MultiViewFit, ViewOverlapError, estimate_rotation, fit_views, refine_rotation
-from .parametric import (
-    ParametricEnv,
-    ParametricFit,
-    ParametricSelection,
-    cube_size_for,
-    fit_parametric,
-    render_parametric,
-    select_parametric,
-)
-from .photo import Photo, downsample_photo, estimate_noise, linearize, load_photo, merge_brackets, photo_from_array
-from .uncertainty import posterior_std
+from .alignment import ViewOverlapError as ViewOverlapError
+from .config import FitConfig as FitConfig
+from .alignment import estimate_rotation as estimate_rotation
+from .alignment import refine_rotation as refine_rotation
+from .data import ProbeData as ProbeData
+from .data import concat_data as concat_data
+from .data import probe_data as probe_data
+from .detect import SphereDetection as SphereDetection
+from .detect import detect_sphere as detect_sphere
+from .model import Ball as Ball
+from .model import ProbeView as ProbeView
+from .model import SphereCircle as SphereCircle
+from .model import parse_ball as parse_ball
+from .model import sample_geometry as sample_geometry
+from .model import sphere_from_rim as sphere_from_rim
+from .multiview import MultiViewFit as MultiViewFit
+from .multiview import fit_views as fit_views
+from .operator import ProbeOperator as ProbeOperator
+from .operator import apply_operator as apply_operator
+from .operator import edge_differences as edge_differences
+from .operator import edge_pairs as edge_pairs
+from .operator import probe_operator as probe_operator
+from .parametric import ParametricEnv as ParametricEnv
+from .parametric import ParametricFit as ParametricFit
+from .parametric import ParametricSelection as ParametricSelection
+from .parametric import cube_size_for as cube_size_for
+from .parametric import fit_parametric as fit_parametric
+from .parametric import render_parametric as render_parametric
+from .parametric import select_parametric as select_parametric
+from .photo import Photo as Photo
+from .photo import downsample_photo as downsample_photo
+from .photo import estimate_noise as estimate_noise
+from .photo import linearize as linearize
+from .photo import load_photo as load_photo
+from .photo import merge_brackets as merge_brackets
+from .photo import photo_from_array as photo_from_array
+from .pipeline import FitResult as FitResult
+from .pipeline import fit_probe as fit_probe
+from .problem import Problem as Problem
+from .report import FitReport as FitReport
+from .problem import make_problem as make_problem
+from .problem import robust_residual as robust_residual
+from .resolution import choose_cube_size as choose_cube_size
+from .resolution import glossy_face_size as glossy_face_size
+from .roughness import RoughnessFit as RoughnessFit
+from .roughness import fit_roughness as fit_roughness
+from .rotations import check_rotation as check_rotation
+from .rotations import rotation_angle_deg as rotation_angle_deg
+from .samples import ProbeSamples as ProbeSamples
+from .samples import ball_samples as ball_samples
+from .samples import glossy_samples as glossy_samples
+from .samples import render_probe as render_probe
+from .samples import render_samples as render_samples
+from .solve import MapFit as MapFit
+from .solve import fit_map as fit_map
+from .solvers import RelativeCG as RelativeCG
+from .uncertainty import posterior_std as posterior_std
 
 __all__ = [
-    "Ball", "FitResult", "MapFit", "Photo", "ProbeData", "ProbeOperator", "ProbeSamples", "ProbeView",
-    "RelativeCG", "SphereCircle", "SphereDetection", "apply_operator", "ball_samples", "choose_cube_size",
-    "demo_fit", "detect_sphere", "downsample_photo", "edge_differences", "edge_pairs", "estimate_noise",
-    "fit_map", "fit_probe", "linearize", "load_photo", "make_problem", "merge_brackets", "parse_ball",
-    "photo_from_array", "posterior_std", "probe_operator", "render_probe", "render_samples",
-    "robust_residual", "sample_geometry", "sphere_from_rim",
-    "RoughnessFit", "fit_roughness", "glossy_face_size", "glossy_samples",
-    "MultiViewFit", "ViewOverlapError", "estimate_rotation", "fit_views", "refine_rotation",
-    "ParametricEnv", "ParametricFit", "ParametricSelection", "cube_size_for", "fit_parametric",
-    "render_parametric", "select_parametric",
+    "Ball", "FitConfig", "FitReport", "FitResult", "MapFit", "MultiViewFit", "ParametricEnv", "ParametricFit", "ParametricSelection", "Photo",
+    "Problem", "ProbeData", "ProbeOperator", "ProbeSamples", "ProbeView", "RelativeCG", "RoughnessFit",
+    "SphereCircle", "SphereDetection", "ViewOverlapError", "apply_operator", "ball_samples", "check_rotation",
+    "choose_cube_size", "concat_data", "cube_size_for", "detect_sphere", "downsample_photo", "edge_differences",
+    "edge_pairs", "estimate_noise", "estimate_rotation", "fit_map", "fit_parametric", "fit_probe", "fit_roughness",
+    "fit_views", "glossy_face_size", "glossy_samples", "linearize", "load_photo", "make_problem", "merge_brackets",
+    "parse_ball", "photo_from_array", "posterior_std", "probe_data", "probe_operator", "refine_rotation",
+    "render_parametric", "render_probe", "render_samples", "robust_residual", "rotation_angle_deg",
+    "sample_geometry", "select_parametric", "sphere_from_rim",
 ]

@@ -1,21 +1,8 @@
-"""The photo of a shiny sphere as a function of the environment map.
+"""The probe: the ball's outline and material, how a photo saw it, and where each pixel looks.
 
-With the ball's geometry and reflectance known, every photo pixel is LINEAR in the map:
-
-    pixel_c = (1 / K) sum_k  F_c(cos_k) * L_c(r_k),        L_c(r) = lookup_cube(cube, r)_c
-
-over ``K`` stratified sub-pixel samples ``k`` (near the rim one pixel covers a large solid
-angle, so one sample per pixel is not enough), with ``r_k`` the mirror direction of the
-ray through sample ``k``, ``cos_k`` the cosine between that ray and the ball's normal,
-``F_c`` the ball's reflectance (conductor Fresnel for a chrome ball: about 0.55-0.65 at
-normal incidence, rising to 1 at grazing) and ``L_c`` the seamless bilinear cube lookup.
-So the whole inverse problem is (weighted, censored, regularised) linear least squares in
-the cube texels; :func:`render_samples` is the forward operator ``A`` and its transpose
-(the adjoint) comes from JAX (``jax.linear_transpose`` / ``vjp``) for free.
-
-Geometry (DESIGN.md ``fit`` contract). The map comes out in the camera's frame: +Z back
-toward the camera, +X right and +Y up in the image; pixel coordinates have their origin
-at the top-left corner of the image, pixel ``(i, j)`` covers ``[j, j+1] x [i, i+1]``.
+Geometry (docs/conventions.md). The map comes out in the camera's frame: +Z back toward
+the camera, +X right and +Y up in the image; pixel coordinates have their origin at the
+top-left corner of the image, pixel ``(i, j)`` covers ``[j, j+1] x [i, i+1]``.
 
 * Perspective (pinhole, vertical field of view ``fov``, principal point at the image
   centre): the sphere is a unit ball whose outline subtends the cone of half-angle
@@ -26,6 +13,10 @@ at the top-left corner of the image, pixel ``(i, j)`` covers ``[j, j+1] x [i, i+
 * Orthographic (camera far away): image position ``(a, b) = ((x - cx) / R, (cy - y) / R)``
   gives the normal ``(a, b, sqrt(1 - a^2 - b^2))`` and the mirror-ball direction of
   :func:`envmap_jax.maps.probe_maps.mirrorball_ab_to_dir`.
+
+The mirror direction of a ray ``u`` hitting the ball at normal ``n`` is
+``r = u - 2 (u . n) n`` and the Fresnel angle's cosine ``-u . n``; :func:`sample_geometry`
+gives both for any raster positions, rotated into the map frame by ``ProbeView.rotation``.
 """
 
 from __future__ import annotations
@@ -38,18 +29,20 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Bool, Float
 
-from ..errors import CameraError, MaterialError, SphereNotFoundError
-from ..maps.cubemap import CubeMap, lookup_cube
+from ..errors import CameraError, MaterialError
 from ..maps.probe_maps import mirrorball_ab_to_dir
 from ..maps.sphere import safe_normalize, safe_sqrt
-
+from ..render.camera import look_at, rays_from_raster
+from ..render.geometry import intersect_sphere
+from ..render.materials import Material, parse_material
+from ..render.shading import CONDUCTOR_PRESETS, fresnel_conductor
 
 class SphereCircle(NamedTuple):
     """The ball's outline in the photo: centre ``(cx, cy)`` and radius ``r`` in pixels.
 
-    Origin at the top-left corner of the image, x to the right, y down (DESIGN.md).
+    Origin at the top-left corner of the image, x to the right, y down (docs/conventions.md).
     """
 
     cx: float
@@ -71,9 +64,9 @@ class Ball(eqx.Module):
     perceptual GGX roughness ``r`` in [0, 1] of :mod:`envmap_jax.render.materials`
     (GGX ``alpha = r^2``, Mitsuba 3's ``roughconductor`` ``alpha``); ``0`` is a smooth
     ball (the mirror model of this module), ``> 0`` a glossy one, whose pixels
-    :func:`ball_samples` draws from the GGX lobe (:mod:`.glossy`). Static: it picks the
+    :func:`ball_samples` draws from the GGX lobe (:mod:`.lobes`). Static: it picks the
     sampling of the operator, it is not a differentiable parameter (fit it with
-    :func:`envmap_jax.inverse.glossy.fit_roughness`). Raises :class:`MaterialError`
+    :func:`envmap_jax.inverse.roughness.fit_roughness`). Raises :class:`MaterialError`
     for a roughness outside [0, 1] or NaN.
     """
 
@@ -102,8 +95,6 @@ class Ball(eqx.Module):
         cos = jnp.asarray(cos)
         if self.kind == "mirror":
             return jnp.broadcast_to(self.tint, cos.shape + (3,)).astype(cos.dtype)
-        from ..render.shading import fresnel_conductor
-
         return self.tint * fresnel_conductor(cos, self.eta, self.k)
 
 
@@ -122,9 +113,6 @@ def parse_ball(spec: "str | Ball" = "chrome", tint=(1.0, 1.0, 1.0)) -> Ball:
     """
     if isinstance(spec, Ball):
         return spec
-    from ..render.materials import Material, parse_material
-    from ..render.shading import CONDUCTOR_PRESETS
-
     def from_material(spec, material, tint) -> Ball:
         """A :class:`Ball` from a render :class:`~envmap_jax.render.materials.Material`: only
         specular materials with no Fresnel (``ggx:R``: a rough perfect reflector) or a
@@ -207,10 +195,8 @@ class ProbeView(eqx.Module):
         return self.fov_deg is None
 
 
-def _camera(view: ProbeView):
+def pinhole_camera(view: ProbeView):
     """The render module's pinhole camera in the camera's own frame (eye 0, looking -Z)."""
-    from ..render.camera import look_at
-
     if not (0.0 < float(view.fov_deg) < 180.0):
         raise CameraError(f"field of view must be in (0, 180) degrees; got {view.fov_deg}")
     return look_at(eye=(0.0, 0.0, 0.0), target=(0.0, 0.0, -1.0), up=(0.0, 1.0, 0.0), fov_deg=float(view.fov_deg))
@@ -218,9 +204,7 @@ def _camera(view: ProbeView):
 
 def pixel_rays(view: ProbeView, x: Float[Array, "..."], y: Float[Array, "..."]) -> Float[Array, "... 3"]:
     """Unit camera-frame rays through raster positions ``(x, y)`` (perspective views)."""
-    from ..render.camera import rays_from_raster
-
-    _, dirs = rays_from_raster(_camera(view), jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32), view.width, view.height)
+    _, dirs = rays_from_raster(pinhole_camera(view), jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32), view.width, view.height)
     return dirs
 
 
@@ -249,14 +233,11 @@ def sphere_centre(view: ProbeView) -> Float[Array, "3"]:
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height"))
-def _perspective_hit(camera, centre: Float[Array, "3"], x: Float[Array, "..."], y: Float[Array, "..."],
+def perspective_hit(camera, centre: Float[Array, "3"], x: Float[Array, "..."], y: Float[Array, "..."],
                      width: int, height: int):
     """Unit camera rays ``u`` through ``(x, y)``, the unit ball's normal where they hit it
     (ball at ``centre``, camera frame) and the hit mask. Under one jit: run op by op,
     each new sample shape cost ~4.6 s of small compilations (measured), jitted ~1 s."""
-    from ..render.camera import rays_from_raster
-    from ..render.geometry import intersect_sphere
-
     _, u = rays_from_raster(camera, x, y, width, height)
     g = intersect_sphere(jnp.zeros_like(u), u, center=centre, radius=1.0)
     return u, g.normal, g.mask
@@ -265,7 +246,7 @@ def _perspective_hit(camera, centre: Float[Array, "3"], x: Float[Array, "..."], 
 @functools.partial(jax.jit, static_argnames=("width", "height"))
 def _perspective_mirror(camera, centre, x, y, width: int, height: int):
     """Mirror directions ``u - 2 (u . n) n``, clamped incidence cosines ``-u . n`` and hit mask."""
-    u, n, hit = _perspective_hit(camera, centre, x, y, width, height)
+    u, n, hit = perspective_hit(camera, centre, x, y, width, height)
     cos_signed = -jnp.sum(u * n, axis=-1)
     return u + 2.0 * cos_signed[..., None] * n, jnp.clip(cos_signed, 0.0, 1.0), hit
 
@@ -304,291 +285,8 @@ def sample_geometry(view: ProbeView, x: Float[Array, "..."], y: Float[Array, "..
         dirs = mirrorball_ab_to_dir(a, b)
         cos = safe_sqrt(1.0 - rho2)
     else:
-        dirs, cos, hit = _perspective_mirror(_camera(view), sphere_centre(view), x, y, view.width, view.height)
+        dirs, cos, hit = _perspective_mirror(pinhole_camera(view), sphere_centre(view), x, y, view.width, view.height)
     dirs = safe_normalize(dirs)
     if view.rotation is not None:
         dirs = jnp.einsum("ij,...j->...i", jnp.asarray(view.rotation, dirs.dtype), dirs)
     return SampleGeometry(dirs, cos, hit)
-
-
-# --------------------------------------------------------------------------------------
-# Samples of the ball's pixels: the rows of the linear operator
-
-
-class ProbeSamples(eqx.Module):
-    """The ball pixels of one or more photos and their sub-pixel samples.
-
-    ``pixel``: (P,) flat index ``row * width + col`` into its photo; ``photo``: (P,)
-    which photo; ``dirs``: (P, K, 3) map directions; ``reflectance``: (P, K, 3) ball
-    reflectance ``tint * F(cos)`` of each sample. The model value of pixel ``p`` is
-    ``mean_k reflectance[p, k] * L(dirs[p, k])`` (:func:`render_samples`).
-    """
-
-    pixel: Int[Array, "P"]
-    photo: Int[Array, "P"]
-    dirs: Float[Array, "P K 3"]
-    reflectance: Float[Array, "P K 3"]
-
-    @property
-    def num_pixels(self) -> int:
-        return int(self.pixel.shape[0])
-
-
-def _subpixel_grid(spp: int) -> np.ndarray:
-    """(spp*spp, 2) stratified offsets in [0, 1)^2, the render module's deterministic grid."""
-    from ..render.camera import subpixel_offsets
-
-    return np.asarray(subpixel_offsets(spp * spp), np.float64)
-
-
-def ball_samples(
-    view: ProbeView,
-    ball: "Ball | str",
-    spp: int = 2,
-    margin: float = 0.0,
-    photo_index: int = 0,
-    lobe_samples: int | None = None,
-    face_size: int | None = None,
-) -> ProbeSamples:
-    """Samples of every pixel lying entirely on the ball (``spp x spp`` per pixel).
-
-    A pixel is kept only when all its samples hit the ball and its centre lies at least
-    ``margin`` pixels inside the outline (real outlines are known to about a pixel and rim
-    pixels mix ball and background, so they are not data). Raises
-    :class:`SphereNotFoundError` if no pixel qualifies or the ball is cut by the frame.
-
-    A glossy ball (``ball.roughness > 0``) replaces each sub-pixel sample's mirror
-    direction by ``lobe_samples`` GGX lobe directions and weights
-    (:func:`envmap_jax.inverse.glossy.glossy_samples`; ``None``: the rule of
-    :func:`envmap_jax.inverse.glossy.default_lobe_samples` for the cube face
-    ``face_size``, by default the face :func:`envmap_jax.inverse.glossy.glossy_face_size`
-    chooses for this ball and pixel count); a smooth ball ignores both.
-    """
-    ball = parse_ball(ball)
-    c = view.circle
-    if not (c.r > 0 and math.isfinite(c.r)):
-        raise SphereNotFoundError(f"sphere radius must be positive; got {c.r}")
-    x0 = max(int(math.floor(c.cx - c.r)) - 1, 0)
-    x1 = min(int(math.ceil(c.cx + c.r)) + 1, view.width)
-    y0 = max(int(math.floor(c.cy - c.r)) - 1, 0)
-    y1 = min(int(math.ceil(c.cy + c.r)) + 1, view.height)
-    if x1 <= x0 or y1 <= y0:
-        raise SphereNotFoundError(f"sphere {tuple(c)} lies outside the {view.width}x{view.height} photo")
-    jj, ii = np.meshgrid(np.arange(x0, x1), np.arange(y0, y1), indexing="xy")
-    jj, ii = jj.ravel(), ii.ravel()
-    # Cheap pre-selection in the image plane, then the exact test on the samples.
-    inner = np.hypot(jj + 0.5 - c.cx, ii + 0.5 - c.cy) <= c.r - margin
-    jj, ii = jj[inner], ii[inner]
-    if jj.size == 0:
-        raise SphereNotFoundError(f"sphere {tuple(c)} covers no whole pixel of the photo")
-    offs = _subpixel_grid(spp)
-    xs = jj[:, None] + offs[None, :, 0]
-    ys = ii[:, None] + offs[None, :, 1]
-    geo = sample_geometry(view, xs, ys)
-    keep = np.asarray(jnp.all(geo.hit, axis=-1))
-    if not keep.any():
-        raise SphereNotFoundError(f"sphere {tuple(c)} covers no whole pixel of the photo")
-    idx = np.nonzero(keep)[0]
-    pixel = jnp.asarray(ii[idx] * view.width + jj[idx], jnp.int32)
-    photo = jnp.full(idx.shape, photo_index, jnp.int32)
-    if ball.roughness > 0.0:
-        from .glossy import glossy_samples
-
-        return glossy_samples(view, ball, xs[idx], ys[idx], pixel, photo, lobe_samples=lobe_samples, face_size=face_size)
-    return ProbeSamples(
-        pixel=pixel,
-        photo=photo,
-        dirs=geo.dirs[idx],
-        reflectance=ball.reflectance(geo.cos[idx]),
-    )
-
-
-def concat_samples(parts: list[ProbeSamples]) -> ProbeSamples:
-    """Join the samples of several photos (same ``spp``) into one problem."""
-    return ProbeSamples(*(jnp.concatenate([getattr(p, f) for p in parts]) for f in ("pixel", "photo", "dirs", "reflectance")))
-
-
-def render_samples(cube: CubeMap, samples: ProbeSamples) -> Float[Array, "P C"]:
-    """The forward operator: ``mean_k reflectance[p, k] * lookup_cube(cube, dirs[p, k])``.
-
-    Linear in ``cube.faces``; ``jax.linear_transpose`` of it is the adjoint (a scatter).
-    """
-    vals = lookup_cube(cube, samples.dirs)
-    return jnp.mean(samples.reflectance * vals, axis=1)
-
-
-def render_probe(
-    cube: CubeMap, view: ProbeView, ball: Ball | str = "chrome", spp: int = 2, background=0.0
-) -> Float[Array, "H W 3"]:
-    """A full synthetic photo of the ball under ``cube`` (background elsewhere; pixels
-    on the outline are the coverage-weighted mix of ball and background)."""
-    ball = parse_ball(ball)
-    offs = _subpixel_grid(spp)
-    jj, ii = np.meshgrid(np.arange(view.width), np.arange(view.height), indexing="xy")
-    xs = jj[..., None] + offs[:, 0]
-    ys = ii[..., None] + offs[:, 1]
-    geo = sample_geometry(view, xs, ys)
-    vals = ball.reflectance(geo.cos) * lookup_cube(cube, geo.dirs)
-    bg = jnp.asarray(background, jnp.float32)
-    vals = jnp.where(geo.hit[..., None], vals, bg)
-    return jnp.mean(vals, axis=2)
-
-
-# --------------------------------------------------------------------------------------
-# Resolution from the data
-
-
-def choose_cube_size(num_pixels: int, pixels_per_texel: float = 8.0, minimum: int = 4, maximum: int = 256) -> int:
-    """Cube face size supported by the probe: the largest power of two with at least
-    ``pixels_per_texel`` ball pixels per map texel.
-
-    A mirror ball spreads its pixels almost uniformly over the sphere of directions
-    (orthographic: dOmega = 4 dA in units of the ball radius), so ``P`` ball pixels
-    support about ``P / pixels_per_texel`` texels, ``6 S^2`` of them on a cube.
-    """
-    s = math.sqrt(max(num_pixels, 1) / (6.0 * pixels_per_texel))
-    size = 2 ** int(math.floor(math.log2(max(s, 1.0))))
-    return int(min(max(size, minimum), maximum))
-
-
-# --------------------------------------------------------------------------------------
-# The operator as an explicit sparse matrix (fast matrix-free products)
-
-
-class ProbeOperator(eqx.Module):
-    """``A`` of :func:`render_samples` as a sparse (P x 6 S^2) matrix per channel, COO.
-
-    ``rows`` (nnz,) pixel of each entry (sorted), ``cols`` (nnz,) flat texel index into
-    (6, S, S), ``vals`` (nnz, 3) per-channel weight ``mean_k reflectance * bilinear``
-    (or ``* [sample in texel]``, :func:`probe_operator`'s ``interpolation="area"``),
-    duplicates within a pixel merged. Built once by :func:`probe_operator`; products
-    are one gather and one segment sum (``A^T``: by ``jax.linear_transpose``, a scatter).
-    """
-
-    rows: Int[Array, "nnz"]
-    cols: Int[Array, "nnz"]
-    vals: Float[Array, "nnz 3"]
-    num_pixels: int = eqx.field(static=True)
-    size: int = eqx.field(static=True)
-
-
-def _pad_sources(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The padding of :func:`envmap_jax.maps.cubemap.padded_faces` as a sparse matrix:
-    ``(pad_index, texel_index, weight)`` triplets, derived from ``padded_faces`` itself.
-
-    Non-corner border texels copy one texel (found by padding a map of texel indices);
-    corner pads average three cube-corner texels (found by padding one-hot maps of the
-    24 corner texels).
-    """
-    from ..maps.cubemap import padded_faces
-
-    p = size + 2
-    n = 6 * size * size
-    with jax.ensure_compile_time_eval():
-        ids = jnp.arange(n, dtype=jnp.float32).reshape(6, size, size, 1)
-        pad_ids = np.asarray(padded_faces(ids))[..., 0].reshape(-1)
-        corner_texels = np.array(
-            [(f * size + i) * size + j for f in range(6) for i in (0, size - 1) for j in (0, size - 1)]
-        )
-        corner_texels = np.unique(corner_texels)
-        onehot = np.zeros((n, corner_texels.size), np.float32)
-        onehot[corner_texels, np.arange(corner_texels.size)] = 1.0
-        pad_w = np.asarray(padded_faces(jnp.asarray(onehot.reshape(6, size, size, -1)))).reshape(6 * p * p, -1)
-    ii, jj = np.meshgrid(np.arange(p), np.arange(p), indexing="ij")
-    is_corner = ((ii == 0) | (ii == p - 1)) & ((jj == 0) | (jj == p - 1))
-    is_corner = np.broadcast_to(is_corner, (6, p, p)).reshape(-1)
-    plain = np.nonzero(~is_corner)[0]
-    pad_idx = [plain]
-    tex_idx = [np.rint(pad_ids[plain]).astype(np.int64)]
-    weight = [np.ones(plain.size, np.float64)]
-    corners = np.nonzero(is_corner)[0]
-    ci, cj = np.nonzero(pad_w[corners] > 0)
-    pad_idx.append(corners[ci])
-    tex_idx.append(corner_texels[cj])
-    weight.append(pad_w[corners][ci, cj].astype(np.float64))
-    return np.concatenate(pad_idx), np.concatenate(tex_idx), np.concatenate(weight)
-
-
-def _bilinear_taps(dirs: np.ndarray, size: int, interpolation: str = "bilinear") -> tuple[np.ndarray, np.ndarray]:
-    """Padded-face flat indices (..., 4) and weights (..., 4) of the seamless bilinear
-    lookup (the arithmetic of ``lookup_cube``: ``x = s S + 1/2`` in the padded face), or
-    with ``interpolation="area"`` the one texel each direction falls in (..., 1), weight 1
-    (padded texel ``j`` is centred at ``x = j``, so the nearest one is ``round(x)``)."""
-    from ..maps.cubemap import face_st
-
-    face, s, t = (np.asarray(a) for a in face_st(jnp.asarray(dirs, jnp.float32)))
-    p = size + 2
-    x = s.astype(np.float64) * size + 0.5
-    y = t.astype(np.float64) * size + 0.5
-    x0 = np.clip(np.floor(x), 0, size)
-    y0 = np.clip(np.floor(y), 0, size)
-    fx = np.clip(x - x0, 0.0, 1.0)
-    fy = np.clip(y - y0, 0.0, 1.0)
-    base = (face.astype(np.int64) * p + y0.astype(np.int64)) * p + x0.astype(np.int64)
-    if interpolation == "area":
-        idx = (base + np.rint(fx).astype(np.int64) + p * np.rint(fy).astype(np.int64))[..., None]
-        return idx, np.ones(idx.shape, np.float64)
-    if interpolation != "bilinear":
-        raise ValueError(f"interpolation must be 'bilinear' or 'area'; got {interpolation!r}")
-    idx = np.stack([base, base + 1, base + p, base + p + 1], axis=-1)
-    w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=-1)
-    return idx, w
-
-
-def probe_operator(samples: ProbeSamples, size: int, interpolation: str = "bilinear") -> ProbeOperator:
-    """The sparse matrix of :func:`render_samples` for cube face ``size`` (see :class:`ProbeOperator`).
-
-    ``interpolation``: ``"bilinear"`` (the renderer's seamless lookup: texel values are
-    point samples of a smooth map) or ``"area"``: each sub-pixel sample sees the mean of
-    the texel it falls in, so a pixel is the box-filtered map and a texel holds the mean
-    radiance over its solid angle (what :func:`~envmap_jax.maps.convert.to_cube`
-    rasterises). A source smaller than a texel (a sun) is then one texel of the right
-    power; under the bilinear model the fit must raise the 2 x 2 texels around it into a
-    peak as bright as the pixels that see the sun, and the broad peak holds too much
-    power (measured on a Mitsuba photo of rooitou_park, 256^2 photo, face 16: diffuse
-    re-render angular error 1.33 degrees bilinear, 0.41 area).
-    """
-    import scipy.sparse as sp
-
-    size = int(size)
-    p = size + 2
-    num_pixels = samples.num_pixels
-    k = samples.dirs.shape[1]
-    idx, w = _bilinear_taps(np.asarray(samples.dirs), size, interpolation)  # (P, K, 4 or 1)
-    taps = idx.shape[-1]
-    pad_src = sp.csr_matrix(
-        (lambda a, b, c: (c, (a, b)))(*_pad_sources(size)), shape=(6 * p * p, 6 * size * size)
-    )
-    refl = np.asarray(samples.reflectance, np.float64)  # (P, K, 3)
-    rows = np.repeat(np.arange(num_pixels), k * taps)
-    cols = []
-    vals = []
-    for c in range(3):
-        # Bilinear weights on padded texels, times the sample's reflectance, averaged
-        # over samples; then padded -> source texels; scipy merges duplicate entries.
-        wc = (w * refl[:, :, c : c + 1] / k).reshape(-1)
-        b = sp.csr_matrix((wc, (rows, idx.reshape(-1))), shape=(num_pixels, 6 * p * p))
-        a = (b @ pad_src).tocsr()
-        a.sum_duplicates()
-        a.sort_indices()
-        cols.append(a)
-    # The reflectance is positive in every channel, so the three matrices share one
-    # sparsity pattern (checked); their data arrays then line up entry for entry.
-    same = all(np.array_equal(cols[0].indptr, a.indptr) and np.array_equal(cols[0].indices, a.indices) for a in cols[1:])
-    if not same:
-        pattern = ((cols[0] != 0) + (cols[1] != 0) + (cols[2] != 0)).astype(np.float64).tocsr()
-        cols = [(a + 0.0 * pattern).tocsr() for a in cols]
-        for a in cols:
-            a.sort_indices()
-    a0 = cols[0].tocoo()
-    r_idx, c_idx = a0.row, a0.col
-    vals = np.stack([a.tocoo().data for a in cols], axis=-1)
-    return ProbeOperator(
-        jnp.asarray(r_idx, jnp.int32), jnp.asarray(c_idx, jnp.int32), jnp.asarray(vals, jnp.float32), num_pixels, size
-    )
-
-
-def apply_operator(op: ProbeOperator, x: Float[Array, "6 S S 3"]) -> Float[Array, "P 3"]:
-    """``A x``: the model value of every ball pixel (equal to :func:`render_samples`)."""
-    flat = x.reshape(-1, x.shape[-1])
-    return jax.ops.segment_sum(op.vals * flat[op.cols], op.rows, num_segments=op.num_pixels, indices_are_sorted=True)

@@ -7,7 +7,7 @@ The map (:class:`ParametricEnv`)::
 
 ``Y_lm`` the real orthonormal SH of :mod:`envmap_jax.lighting.sh` (z polar axis, flat
 index ``l*l + l + m``, no Condon-Shortley phase), ``c`` ((L+1)^2, 3) coefficients,
-``mu_k`` unit light directions (toward the light, DESIGN.md), ``kappa_k > 0`` sharpness,
+``mu_k`` unit light directions (toward the light, docs/conventions.md), ``kappa_k > 0`` sharpness,
 ``a_k >= 0`` (3,) peak radiance. A lobe is evaluated as ``exp(-kappa |mu - w|^2 / 2)``,
 equal for unit vectors and free of the cancellation in ``1 - mu . w`` that would cost a
 ``kappa = 1e4`` lobe its float32 accuracy near the peak. Its power (radiance times solid
@@ -28,7 +28,7 @@ The fit (:func:`fit_parametric`)::
 
     minimise  sum_p rho( (m_p - y_p) / sigma_p ),   one-sided min(., 0) where censored,
 
-with ``rho`` and the censored rows exactly as in :mod:`.fit` (:func:`.fit.robust_residual`).
+with ``rho`` and the censored rows exactly as in :mod:`.problem` (:func:`~.problem.robust_residual`).
 Unknowns and their parameterisation (positivity and no singularities by construction):
 
 * SH coefficients: linear, unconstrained. (A sum of SH cannot be made non-negative by a
@@ -46,7 +46,7 @@ Scaling: every unknown is divided by the norm of its column of the whitened Jaco
 the start (Jacobi scaling), so the Gauss-Newton matrix has a unit diagonal whatever the
 units: a 3e5 sun, kappa = 1e4 and SH of a unit sky are equally well conditioned in
 float32. The solve is optimistix Levenberg-Marquardt (default; its trust region tuned,
-:class:`_TrustRegion`) or Gauss-Newton with Armijo backtracking, each step by Cholesky of
+:class:`~.solvers.EagerTrustRegion`) or Gauss-Newton with Armijo backtracking, each step by Cholesky of
 the normal equations (a few hundred unknowns), all under one ``jax.jit`` whose shapes
 depend only on the data and on the largest order and light count: the candidates of a
 model selection differ only in masks (unused unknowns are pinned by unit residuals), so
@@ -73,16 +73,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-import lineax as lx
 from jaxtyping import Array, Bool, Float
 
 from ..errors import ConvergenceError, NonFiniteError, ShapeError
 from ..lighting.sh import num_coeffs, sh_eval, sh_order_of
-from ..maps import cubemap as _cube
-from ..maps.cubemap import CubeMap
+from ..maps.cubemap import CubeMap, face_st, texel_directions, texel_solid_angles
 from ..maps.sphere import fibonacci_sphere, frame, safe_normalize
-from .fit import ProbeData, map_scale, robust_residual
-from .model import ProbeSamples
+from ..render.camera import subpixel_offsets
+from .data import ProbeData, map_scale
+from .problem import robust_residual
+from .samples import ProbeSamples
+from .solvers import SolverSpec, least_squares_solver
 
 __all__ = [
     "ParametricEnv",
@@ -215,8 +216,6 @@ def _footprints(dirs: Float[Array, "P K 3"], refl: Float[Array, "P K 3"]) -> _Fo
     gives ``E = 0``: lobes are then point-sampled at the sample. Samples drawn from a
     glossy ball's GGX lobe are not a pixel grid: this model is for smooth (mirror,
     conductor) balls."""
-    from ..render.camera import subpixel_offsets
-
     k = dirs.shape[1]
     with jax.ensure_compile_time_eval():  # a constant, also when traced under jit
         offs = np.asarray(subpixel_offsets(k), np.float64)  # (K, 2), x right, y down, in [0, 1)
@@ -336,20 +335,15 @@ def render_parametric(env: ParametricEnv, samples: ProbeSamples) -> Float[Array,
 
 @functools.lru_cache(maxsize=16)
 def _sub_texels_np(size: int, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """float64 unit directions (6, S, S, k*k, 3) of a k x k grid of sub-texel centres and
-    their exact solid angles (6, S, S, k*k) (they sum to each texel's solid angle)."""
+    """Unit directions (6, S, S, k*k, 3) of a k x k grid of sub-texel centres and their
+    exact solid angles (6, S, S, k*k) (they sum to each texel's solid angle): the texels of
+    the face-``S k`` cube, regrouped by the face-``S`` texel they fall in."""
     n = size * k
-    e = np.linspace(-1.0, 1.0, n + 1)
-    c = 0.5 * (e[:-1] + e[1:])
-    tc, sc = np.meshgrid(c, c, indexing="ij")  # rows ~ t, columns ~ s (cubemap module doc)
-    face = np.broadcast_to(np.arange(6)[:, None, None], (6, n, n))
-    p = _cube._face_point(face, np.broadcast_to(sc, face.shape), np.broadcast_to(tc, face.shape), np)
-    p = p / np.linalg.norm(p, axis=-1, keepdims=True)
-    a = _cube._area_element
-    x0, x1, y0, y1 = e[:-1][None, :], e[1:][None, :], e[:-1][:, None], e[1:][:, None]
-    omega = a(x1, y1) - a(x0, y1) - a(x1, y0) + a(x0, y0)
-    omega = np.broadcast_to(omega, (6, n, n))
-    dirs = p.reshape(6, size, k, size, k, 3).transpose(0, 1, 3, 2, 4, 5).reshape(6, size, size, k * k, 3)
+    with jax.ensure_compile_time_eval():  # NumPy constants even when called under jit
+        dirs = np.asarray(texel_directions(n), np.float64)
+        omega = np.asarray(texel_solid_angles(n), np.float64)
+    dirs = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)
+    dirs = dirs.reshape(6, size, k, size, k, 3).transpose(0, 1, 3, 2, 4, 5).reshape(6, size, size, k * k, 3)
     omega = omega.reshape(6, size, k, size, k).transpose(0, 1, 3, 2, 4).reshape(6, size, size, k * k)
     return dirs, omega
 
@@ -376,7 +370,7 @@ def _lobe_nodes(mu: Float[Array, "K 3"], kappa: Float[Array, "K"], n_u: int, n_p
 
 def _texel_index(dirs: Float[Array, "... 3"], size: int):
     """Flat texel index ``(face * S + row) * S + col`` of the texel containing each direction."""
-    face, s, t = _cube.face_st(dirs)
+    face, s, t = face_st(dirs)
     col = jnp.clip(jnp.floor(s * size), 0, size - 1).astype(jnp.int32)
     row = jnp.clip(jnp.floor(t * size), 0, size - 1).astype(jnp.int32)
     return (face * size + row) * size + col
@@ -385,7 +379,8 @@ def _texel_index(dirs: Float[Array, "... 3"], size: int):
 @functools.partial(jax.jit, static_argnames=("size", "k_sh", "k_lobe", "n_u", "n_phi"))
 def _to_cube_jit(env: ParametricEnv, size: int, k_sh: int, k_lobe: int, n_u: int, n_phi: int):
     dt = env.sh.dtype
-    omega_t = jnp.asarray(_cube._solid_angles_np(size), dt)  # (6, S, S)
+    with jax.ensure_compile_time_eval():
+        omega_t = texel_solid_angles(size, dt)  # (6, S, S)
     # SH part: solid-angle-weighted mean of k_sh x k_sh sub-texel samples, face by face.
     d_sh, w_sh = (jnp.asarray(a, dt) for a in _sub_texels_np(size, k_sh))
 
@@ -576,7 +571,7 @@ def _model(sh, mu, kappa, amp, design: _Design) -> Float[Array, "P 3"]:
 
 
 def _whitened(model, design: _Design):
-    """``(m - y) / sigma``, one-sided ``min(., 0)`` on censored entries (as in :mod:`.fit`)."""
+    """``(m - y) / sigma``, one-sided ``min(., 0)`` on censored entries (as in :mod:`.problem`)."""
     r = (model - design.value) / design.sigma
     return jnp.where(design.censored, jnp.minimum(r, 0.0), r)
 
@@ -594,85 +589,18 @@ def _residuals(x, args, cfg: _SolveConfig):
     # lobe's sharpness or position has no data (a saturated logit, a lobe off the ball).
     return robust_residual(r, cfg.loss, cfg.delta), jnp.where(chart.active > 0, _RIDGE, 1.0) * x
 
-
-
-class _TrustRegion(optx.ClassicalTrustRegion):
-    """optimistix's classical trust-region update, starting from ``initial_step_size``.
-
-    optimistix starts LM at step size 1 (damping ``lambda = 1``, the size of the unit
-    diagonal of our Jacobi-scaled Gauss-Newton matrix) and grows it only when the quadratic
-    model predicts the reduction to within 1 %; on the lobes' curved landscape that keeps
-    the damping high for tens of steps. Here the damping starts at ``1 / initial_step_size``
-    and is relaxed whenever the prediction is within a factor 2 (Nocedal & Wright's
-    usual constants: accept above 0.01, grow above 0.5)."""
-
-    initial_step_size: float = 1e2
-
-    def init(self, y, f_info_struct):
-        state = super().init(y, f_info_struct)
-        return eqx.tree_at(lambda s: s.step_size, state, jnp.asarray(self.initial_step_size, jnp.float32))
-
-    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
-        step_size, accept, result, state = super().step(first_step, y, y_eval, f_info, f_eval_info, state)
-        # At the optimum the predicted decrease falls below float32 rounding of the loss, so
-        # the ratio test rejects every step and (termination being tested on accepted steps)
-        # LM would spin to max_steps. Accept such a step when it is harmless (not worse
-        # beyond rounding): the Cauchy test then ends the solve.
-        y_diff = jax.tree_util.tree_map(lambda a, b: a - b, y_eval, y)
-        predicted = self.predict_reduction(y_diff, f_info)
-        f0, f1 = f_info.as_min(), f_eval_info.as_min()
-        tol = 1e-5 * jnp.abs(f0) + 1e-30
-        settled = (-predicted <= tol) & (f1 <= f0 + tol)
-        return step_size, accept | settled, result, state
-
-
-def _quiet(**kwargs):
-    del kwargs
-
-
-class _LevenbergMarquardt(optx.AbstractGaussNewton):
-    """optimistix Levenberg-Marquardt (damped Newton descent) with :class:`_TrustRegion`,
-    each step by Cholesky of the (few hundred square) normal equations: XLA's CPU QR of the
-    tall Jacobian costs ~1000 times more and buys nothing once the unknowns are scaled."""
-
-    rtol: float
-    atol: float
-    norm: Any
-    descent: optx.DampedNewtonDescent
-    search: _TrustRegion
-    verbose: Any
-
-    def __init__(self, rtol: float, atol: float):
-        self.rtol, self.atol, self.norm = rtol, atol, optx.rms_norm
-        self.descent = optx.DampedNewtonDescent(linear_solver=lx.Normal(lx.Cholesky()))
-        self.search = _TrustRegion(high_cutoff=0.5, low_cutoff=0.01, high_constant=3.0, low_constant=0.25)
-        self.verbose = _quiet
-
-
-class _DampedGaussNewton(optx.AbstractGaussNewton):
-    """optimistix Gauss-Newton step (normal equations, Cholesky) globalised by Armijo backtracking."""
-
-    rtol: float
-    atol: float
-    norm: Any
-    descent: optx.NewtonDescent
-    search: optx.BacktrackingArmijo
-    verbose: Any
-
-    def __init__(self, rtol: float, atol: float):
-        self.rtol, self.atol, self.norm = rtol, atol, optx.rms_norm
-        self.descent = optx.NewtonDescent(linear_solver=lx.Normal(lx.Cholesky()))
-        self.search = optx.BacktrackingArmijo(decrease_factor=0.5, slope=0.1)
-        self.verbose = _quiet
+def _solver_spec(cfg: _SolveConfig) -> SolverSpec:
+    """LM with the eager trust region, or Gauss-Newton with Armijo backtracking; each step
+    by Cholesky of the (few hundred square) normal equations: XLA's CPU QR of the tall
+    Jacobian costs ~1000 times more and buys nothing once the unknowns are scaled."""
+    if cfg.solver not in ("lm", "gn"):
+        raise ValueError(f"unknown solver {cfg.solver!r}; use 'lm' or 'gn'")
+    return SolverSpec(method="lm" if cfg.solver == "lm" else "gn_armijo", linear="cholesky", rtol=cfg.rtol,
+                      atol=cfg.atol, trust_region="eager")
 
 
 def _make_solver(cfg: _SolveConfig):
-    if cfg.solver == "lm":
-        return _LevenbergMarquardt(cfg.rtol, cfg.atol)
-    if cfg.solver == "gn":
-        return _DampedGaussNewton(cfg.rtol, cfg.atol)
-    raise ValueError(f"unknown solver {cfg.solver!r}; use 'lm' or 'gn'")
-
+    return least_squares_solver(_solver_spec(cfg))
 
 class _Stats(NamedTuple):
     chi2: Float[Array, ""]
@@ -1089,7 +1017,7 @@ def fit_parametric(
     Lights are added greedily (module doc), each addition followed by a joint
     Levenberg-Marquardt (``solver="lm"``) or Gauss-Newton (``"gn"``) refit of every
     unknown. ``loss``: ``"l2"``, ``"huber"`` or ``"cauchy"`` at scale ``delta`` (in units of
-    sigma, :func:`.fit.robust_residual`); censored entries are lower bounds. ``kappa_range``
+    sigma, :func:`~.problem.robust_residual`); censored entries are lower bounds. ``kappa_range``
     bounds the sharpness. Raises :class:`~envmap_jax.errors.ConvergenceError` when the
     result is not finite (unless ``raise_on_failure`` is False).
 

@@ -1,11 +1,11 @@
-"""Choosing the prior weight: generalised cross-validation (GCV), and the misfit rule.
+"""Choosing the prior weight: the discrepancy principle, generalised cross-validation (GCV), and the misfit rule.
 
-The discrepancy principle (:func:`envmap_jax.inverse.fit.fit_map`, ``chi^2(lam) = N``)
+The discrepancy principle (:func:`~.solve.fit_map`, ``chi^2(lam) = N``)
 needs the noise level to be right. When the model cannot reach it at any weight (a sun
 finer than a texel, a ball that is not an ideal sphere: ``chi^2 / N > 1`` even at
 ``lam -> 0``), it pins at the smallest weight and the map fills with noise. GCV (Golub,
 Heath & Wahba 1979) does not need the noise level: for the problem linearised at a fit
-(:func:`~envmap_jax.inverse.uncertainty.linearize_problem`; the active set of censored
+(:func:`~.problem.linearize_problem`; the active set of censored
 rows and the robust IRLS weights held fixed),
 
     x_lam = H_lam^-1 A^T W y,   H_lam = A^T W A + lam / s_x^2 D^T D,
@@ -26,9 +26,9 @@ import math
 from typing import NamedTuple
 
 import numpy as np
+import scipy.sparse.linalg as spla
 
-from .uncertainty import LinearizedProblem
-
+from .problem import LinearizedProblem, sparse_identity
 
 class GCVCurve(NamedTuple):
     """GCV evaluated at prior weights ``lams`` (ascending): ``gcv``, ``chi2`` (whitened
@@ -47,8 +47,6 @@ class GCVCurve(NamedTuple):
 
 def _gcv_point(lin: LinearizedProblem, lam: float, probes: np.ndarray | None, with_dof: bool = True) -> tuple[float, float]:
     """``(chi^2, dof)`` at one ``lam`` (all channels)."""
-    import scipy.sparse.linalg as spla
-
     chi2 = 0.0
     dof = 0.0
     for c in range(3):
@@ -57,7 +55,7 @@ def _gcv_point(lin: LinearizedProblem, lam: float, probes: np.ndarray | None, wi
         # Texels no row sees and no prior couples (lam = 0) make H singular; a ridge far
         # below any data or prior curvature keeps the factorisation defined.
         ridge = 1e-10 * max(float(h.diagonal().max()), 1e-30)
-        h = h + ridge * _identity(n)
+        h = h + ridge * sparse_identity(n)
         lu = spla.splu(h)
         x = lu.solve(np.asarray(lin.rhs[c], np.float64))
         r = lin.ops[c] @ x - lin.values[:, c]
@@ -169,8 +167,56 @@ def misfit_prior_weight(
         lam = float(math.exp(math.log(lams[k]) + min(max(t, 0.0), 1.0) * (math.log(lams[k + 1]) - math.log(lams[k]))))
     return lam, {"prior_weight": lams.tolist(), "chi2": chi2.tolist(), "target_chi2": target, "num_data": num}
 
+def discrepancy_search(run, x_init, lam_range, max_solves, *, target_factor: float = 1.0, known=None):
+    """Morozov's discrepancy principle: ``lam`` with ``chi^2(lam) = c N`` (``c`` =
+    ``target_factor``: 1 for a noise model that describes the misfit, the estimated
+    overdispersion otherwise).
 
-def _identity(n):
-    import scipy.sparse as sp
+    ``run(lam, x_start) -> (x, record)`` solves at one weight. ``chi^2`` grows
+    monotonically with ``lam``; a secant search on ``log chi^2`` against ``log lam``
+    (slope clamped to [0.05, 2]), each solve warm-started from the last, stopping within
+    20 % of the target, at a bound of ``lam_range`` or after ``max_solves`` solves.
+    ``known``: ``(lam, x, record)`` of a solve already made (the secant's first point;
+    when it already lies above the target's 20 % band from below, no solve is made).
+    Returns ``(x, record)`` of the solve closest to the target.
+    """
+    lo, hi = math.log(lam_range[0]), math.log(lam_range[1])
+    pts, best = [], None
 
-    return sp.identity(n, format="csc")
+    def target_of(r):
+        return math.log(max(target_factor * r["num_data"], 1e-30))
+
+    def miss(r):
+        return abs(math.log(max(r["chi2"], 1e-30)) - target_of(r)) if r["finite"] else math.inf
+
+    if known is not None:
+        lam_k, x_k, rec_k = known
+        pts.append((math.log(lam_k), math.log(max(rec_k["chi2"], 1e-30))))
+        best = (x_k, rec_k)
+        if rec_k["finite"] and pts[0][1] - target_of(rec_k) > -math.log(1.2):
+            return best  # the smallest weight already misfits at least the target: no search
+    log_lam = min(max(math.log(1e-2), lo), hi)
+    x_cur, rec = run(math.exp(log_lam), x_init if best is None else best[0])
+    pts.append((log_lam, math.log(max(rec["chi2"], 1e-30))))
+    if best is None or miss(rec) <= miss(best[1]):
+        best = (x_cur, rec)
+    target = target_of(rec)
+    for _ in range(max_solves - 1):
+        err = pts[-1][1] - target
+        if not rec["finite"] or abs(err) < math.log(1.2):
+            break
+        if len(pts) == 1:
+            new = log_lam - 1.5 * err
+        else:
+            (l0, c0), (l1, c1) = sorted(pts[-2:])
+            slope = (c1 - c0) / (l1 - l0) if l1 != l0 else 0.5
+            new = pts[-1][0] - err / min(max(slope, 0.05), 2.0)
+        new = min(max(new, lo), hi)
+        if abs(new - pts[-1][0]) < 1e-3:
+            break  # pinned at a bound of lam_range
+        log_lam = new
+        x_cur, rec = run(math.exp(log_lam), x_cur)
+        pts.append((log_lam, math.log(max(rec["chi2"], 1e-30))))
+        if miss(rec) <= miss(best[1]):
+            best = (x_cur, rec)
+    return best

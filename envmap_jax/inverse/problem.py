@@ -1,0 +1,263 @@
+"""The map solve's objective: residuals, priors, robust losses and positivity.
+
+Find cube texels ``x >= 0`` (6, S, S, 3) minimising
+
+    sum_p rho( (A x - y)_p / sigma_p )  +  lam * sum_(i,j) in E  phi( (x_i - x_j) / s_x )
+
+* ``A`` the photo operator (:mod:`.operator`), ``y`` the linear photo, ``sigma`` the
+  per-pixel noise (:mod:`.data`); censored (clipped) pixels give only a lower bound
+  ``y_p <= (A x)_p`` and enter as the one-sided residual ``min(A x - y, 0)``.
+* ``rho`` the robust loss (``"l2"``, ``"huber"`` or ``"cauchy"``), written as a residual
+  ``sign(r) sqrt(2 rho(r))`` (Triggs et al.'s square-rooted robust residual) so that
+  Gauss-Newton applies unchanged; near ``r = 0`` it is ``r`` itself (double ``where``).
+* ``E`` the seam-aware 4-neighbour graph of the cube's texels
+  (:func:`~.operator.edge_pairs`): its quadratic form is the graph Laplacian, so
+  directions never seen (behind the ball) are filled by harmonic interpolation, not
+  invented. ``phi`` is quadratic (``"smooth"``), quadratic relative to the brightness
+  (``"relative"``, the default: edge ``(i, j)`` weighted by ``(s_x / (s_x + m_ij))^2``
+  with ``m_ij`` the mean of the two texels in a first least-squares fit, so the prior
+  penalises relative changes, like a prior on log-radiance gradients, and a sun far above
+  the scale costs little to keep) or Huber (``"tv"``, edge-preserving). ``s_x`` is the
+  map's radiance scale (:func:`~.data.map_scale`).
+
+Positivity by parameterisation: ``x = tau softplus(D z / tau)``, with ``D`` the Jacobi
+scaling (``D_j = sqrt(c / h_j)`` for ``h_j`` a diagonal majoriser of ``A^T W A + lam L``),
+so the Gauss-Newton matrix in ``z`` has a uniform diagonal. The scaling is the
+preconditioner (optimistix passes none to lineax).
+
+:func:`linearize_problem` gives the same problem as sparse normal equations (float64,
+scipy) at a fitted map, for the posterior (:mod:`.uncertainty`) and the prior-weight
+rules (:mod:`.prior_weight`).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse as sp
+from jaxtyping import Array, Bool, Float
+
+from .data import ProbeData, map_scale
+from .operator import ProbeOperator, apply_operator, edge_differences, edge_pair_array, edge_pairs, probe_operator
+
+def robust_residual(r: Float[Array, "..."], loss: str, delta: float) -> Float[Array, "..."]:
+    """``sign(r) sqrt(2 rho(r))`` for ``rho`` = l2 (``r^2 / 2``), Huber or Cauchy at scale ``delta``.
+
+    Huber: ``r`` for ``|r| <= delta``, else ``sign(r) sqrt(2 delta |r| - delta^2)`` (C1).
+    Cauchy: ``sign(r) delta sqrt(log(1 + (r / delta)^2))``, taken as ``r`` near 0 where
+    the square root's derivative would be 0 * inf.
+    """
+    if loss == "l2":
+        return r
+    a = jnp.abs(r)
+    if loss == "huber":
+        big = a > delta
+        safe = jnp.where(big, a, delta)
+        return jnp.where(big, jnp.sign(r) * jnp.sqrt(2.0 * delta * safe - delta * delta), r)
+    if loss == "cauchy":
+        small = a < 1e-4 * delta
+        safe = jnp.where(small, delta, r)
+        val = jnp.sign(safe) * delta * jnp.sqrt(jnp.log1p((safe / delta) ** 2))
+        return jnp.where(small, r, val)
+    raise ValueError(f"unknown loss {loss!r}; use 'l2', 'huber' or 'cauchy'")
+
+
+def positive(v, tau):
+    """``tau softplus(v / tau)``: positive, ``~v`` for ``v >> tau``, smooth everywhere."""
+    return tau * jax.nn.softplus(v / tau)
+
+
+def positive_inverse(x, tau):
+    """Inverse of :func:`positive` for ``x > 0`` (``x`` is floored at ``tau * 1e-3``)."""
+    u = jnp.maximum(x, 1e-3 * tau) / tau
+    # log(expm1(u)) without overflow for large u.
+    return tau * jnp.where(u > 20.0, u, jnp.log(jnp.expm1(jnp.minimum(u, 20.0))))
+
+
+class SolveConfig(NamedTuple):
+    """Static choices of one solve (hashable: part of the jit cache key)."""
+
+    solver: str = "gn"
+    loss: str = "huber"
+    delta: float = 3.0
+    prior: str = "relative"
+    prior_delta: float = 0.05
+    positivity: bool = True
+    max_steps: int = 10
+    cg_steps: int = 100
+    cg_rtol: float = 1e-3
+    linear: str = "relcg"
+    # Termination (optimistix's Cauchy test on the accepted step, RMS norm): residuals
+    # are in units of the noise and z is dimensionless (~1), so atol = 5e-2 means "the
+    # step moved the residuals by 5 % of the noise (RMS)"; a linear problem's remaining
+    # error is then about cg_rtol times that. (float32 rounding alone moves them ~1 %.)
+    rtol: float = 1e-3
+    atol: float = 5e-2
+    progress: bool = False
+
+
+class SolveArgs(eqx.Module):
+    op: ProbeOperator
+    value: Float[Array, "P 3"]
+    sigma: Float[Array, "P 3"]
+    censored: Bool[Array, "P 3"]
+    scale: Float[Array, "6 S S 3"]  # Jacobi scaling D (x = positive(D z))
+    lam: Float[Array, ""]
+    tau: Float[Array, ""]
+    map_scale: Float[Array, ""]
+    edge_w: Float[Array, "E 3"]  # per-edge prior weights (1: the plain quadratic prior)
+
+
+def map_from_z(z, args: SolveArgs, cfg: SolveConfig):
+    v = args.scale * z
+    return positive(v, args.tau) if cfg.positivity else v
+
+
+def data_residual(x, args: SolveArgs):
+    """Whitened residual ``(A x - y) / sigma``, one-sided where censored."""
+    r = (apply_operator(args.op, x) - args.value) / args.sigma
+    return jnp.where(args.censored, jnp.minimum(r, 0.0), r)
+
+
+def prior_residual(x, args: SolveArgs, cfg: SolveConfig):
+    d = edge_differences(x) / args.map_scale * jnp.sqrt(args.edge_w)
+    if cfg.prior == "tv":
+        d = robust_residual(d, "huber", cfg.prior_delta)
+    elif cfg.prior not in ("smooth", "relative"):
+        raise ValueError(f"unknown prior {cfg.prior!r}; use 'relative', 'smooth' or 'tv'")
+    return jnp.sqrt(args.lam) * d
+
+
+def residuals(z, args: SolveArgs, cfg: SolveConfig):
+    x = map_from_z(z, args, cfg)
+    r = robust_residual(data_residual(x, args), cfg.loss, cfg.delta)
+    return (r, prior_residual(x, args, cfg))
+
+
+def diag_majoriser(op: ProbeOperator, sigma) -> Float[Array, "6 S S 3"]:
+    """Diagonal of ``A^T W A`` with ``W = 1 / sigma^2``: ``sum_p w_p A_pj^2`` (exact,
+    from the sparse entries; one segment sum)."""
+    w = 1.0 / jnp.square(sigma)
+    contrib = jnp.square(op.vals) * w[op.rows]
+    n = 6 * op.size * op.size
+    return jax.ops.segment_sum(contrib, op.cols, num_segments=n).reshape(6, op.size, op.size, 3)
+
+
+class Problem(NamedTuple):
+    """Everything a solve at one face size needs (built by :func:`make_problem`)."""
+
+    op: ProbeOperator
+    value: Float[Array, "P 3"]
+    sigma: Float[Array, "P 3"]
+    censored: Bool[Array, "P 3"]
+    h_data: Float[Array, "6 S S 3"]
+    map_scale: Float[Array, ""]
+    edge_w: Float[Array, "E 3"] | None = None
+
+    @property
+    def size(self) -> int:
+        return self.op.size
+
+    def edge_weights(self) -> Float[Array, "E 3"]:
+        """Per-edge prior weights (ones for the plain quadratic prior)."""
+        if self.edge_w is None:
+            return jnp.ones((12 * self.size * self.size, 3), jnp.float32)
+        return self.edge_w
+
+    def args(self, lam) -> SolveArgs:
+        """Solver arguments at prior weight ``lam``: the Jacobi scaling makes the
+        Gauss-Newton matrix's diagonal uniform (``z`` is dimensionless, ~1)."""
+        lam = jnp.asarray(lam, jnp.float32)
+        ew = self.edge_weights()
+        pairs = edge_pairs(self.size)
+        n = 6 * self.size * self.size
+        # Diagonal of the weighted graph Laplacian: the sum of each texel's edge weights.
+        deg = jax.ops.segment_sum(jnp.concatenate([ew, ew]), jnp.concatenate([pairs[:, 0], pairs[:, 1]]), num_segments=n)
+        h = self.h_data + lam * deg.reshape(self.h_data.shape) / jnp.square(self.map_scale)
+        h_mean = jnp.mean(h)
+        scale = self.map_scale * jnp.sqrt(h_mean / jnp.maximum(h, 1e-12 * h_mean))
+        return SolveArgs(self.op, self.value, self.sigma, self.censored, scale, lam, 1e-3 * self.map_scale, self.map_scale, ew)
+
+    def with_relative_prior(self, x: Float[Array, "6 S S 3"]) -> "Problem":
+        """The prior made relative to the brightness of a first estimate ``x``:
+        edge ``(i, j)`` weighted by ``w_ij = (s / (s + m_ij))^2``, ``m_ij = (x_i^+ + x_j^+) / 2``,
+        ``s`` the map's radiance scale (module doc, ``"relative"`` prior)."""
+        pairs = edge_pairs(self.size)
+        flat = jnp.maximum(jnp.asarray(x, jnp.float32).reshape(-1, 3), 0.0)
+        m = 0.5 * (flat[pairs[:, 0]] + flat[pairs[:, 1]])
+        return self._replace(edge_w=jnp.square(self.map_scale / (self.map_scale + m)))
+
+
+def make_problem(data: ProbeData, size: int, interpolation: str = "bilinear") -> Problem:
+    """Build the sparse operator for face ``size`` (``interpolation``: see
+    :func:`~.operator.probe_operator`) and the solver's fixed arrays."""
+    op = probe_operator(data.samples, size, interpolation)
+    refl = jnp.mean(data.samples.reflectance, axis=1)
+    return Problem(op, data.value, data.sigma, data.censored, diag_majoriser(op, data.sigma),
+                   map_scale(data.value, data.censored, refl))
+
+
+def z_from_x(x, args: SolveArgs, positivity: bool):
+    v = positive_inverse(x, args.tau) if positivity else x
+    return v / args.scale
+
+class LinearizedProblem(NamedTuple):
+    """The whitened problem linearised at a fitted map, per channel ``c`` (float64, scipy):
+    ``data[c] = A_c^T W_c A_c``, ``rhs[c] = A_c^T W_c y_c``, ``priors[c] = D^T E_c D`` (the
+    seam-aware graph Laplacian with the problem's edge weights ``E_c``), ``weights`` (P, 3) the active rows' ``W`` (0 for satisfied censored
+    rows; IRLS-reduced for robust-loss outliers), ``ops[c] = A_c``, ``lam_unit`` the factor
+    turning ``lam`` into the Laplacian's weight (``1 / s_x^2``)."""
+
+    ops: list
+    weights: np.ndarray
+    values: np.ndarray
+    data: list
+    rhs: list
+    priors: list
+    lam_unit: float
+
+    def hessian(self, c: int, lam: float):
+        """``H_c = A_c^T W_c A_c + lam / s_x^2 D^T D`` (CSC)."""
+        return (self.data[c] + lam * self.lam_unit * self.priors[c]).tocsc()
+
+
+def linearize_problem(problem: Problem, x: np.ndarray, loss: str = "l2", delta: float = 3.0) -> LinearizedProblem:
+    """The active set and robust weights at ``x``, and the sparse normal-equation pieces
+    (see :class:`LinearizedProblem` and the module doc)."""
+    size = problem.size
+    n = 6 * size * size
+    args = problem.args(1.0)
+    r = np.asarray(data_residual(jnp.asarray(x, jnp.float32), args))
+    censored = np.asarray(problem.censored)
+    active = (~censored) | (r < 0)
+    w = np.where(active, 1.0 / np.square(np.asarray(problem.sigma, np.float64)), 0.0)
+    if loss in ("huber", "cauchy"):
+        a = np.abs(r)
+        w = w * (np.minimum(1.0, delta / np.maximum(a, 1e-12)) if loss == "huber" else 1.0 / (1.0 + (a / delta) ** 2))
+    rows = np.asarray(problem.op.rows)
+    cols = np.asarray(problem.op.cols)
+    vals = np.asarray(problem.op.vals, np.float64)
+    y = np.asarray(problem.value, np.float64)
+    pairs = edge_pair_array(size)
+    e = pairs.shape[0]
+    d = sp.csr_matrix(
+        (np.concatenate([np.ones(e), -np.ones(e)]), (np.tile(np.arange(e), 2), np.concatenate([pairs[:, 0], pairs[:, 1]]))),
+        shape=(e, n),
+    )
+    ew = np.asarray(problem.edge_weights(), np.float64)
+    ops, data, rhs, priors = [], [], [], []
+    for c in range(3):
+        a = sp.csr_matrix((vals[:, c], (rows, cols)), shape=(problem.op.num_pixels, n))
+        ops.append(a)
+        data.append((a.T @ sp.diags(w[:, c]) @ a).tocsc())
+        rhs.append(a.T @ (w[:, c] * y[:, c]))
+        priors.append((d.T @ sp.diags(ew[:, c]) @ d).tocsc())
+    return LinearizedProblem(ops, w, y, data, rhs, priors, 1.0 / float(problem.map_scale) ** 2)
+
+def sparse_identity(n: int):
+    """The (n, n) identity as a scipy CSC matrix."""
+    return sp.identity(n, format="csc")
