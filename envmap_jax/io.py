@@ -256,9 +256,18 @@ def _reason(message: str) -> str:
     return line.rstrip(".")
 
 
+def _geterror(source) -> str:
+    """``source.geterror()`` (OpenImageIO module, ImageInput or ImageBuf), also when the
+    message holds bytes of a corrupt file that are not UTF-8 (the binding raises then)."""
+    try:
+        return source.geterror() or ""
+    except UnicodeDecodeError:
+        return "(an error message that is not text: the file is corrupt)"
+
+
 def _clear_oiio_errors() -> None:
     # OpenImageIO prints pending global errors at exit; we report them ourselves.
-    oiio.geterror()
+    _geterror(oiio)
 
 
 def _bit_depth(fmt: oiio.TypeDesc) -> int:
@@ -380,7 +389,7 @@ def read_header(path) -> tuple[int, int, int]:
     _check_readable(path, fmt_name)
     inp = oiio.ImageInput.open(path)
     if inp is None:
-        reason = _reason(oiio.geterror())
+        reason = _reason(_geterror(oiio))
         _clear_oiio_errors()
         raise ImageReadError(f"cannot read {path!r} as {fmt_name}: {reason}")
     try:
@@ -419,11 +428,11 @@ def read_image(
     _check_readable(path, fmt_name)
     inp = oiio.ImageInput.open(path)
     if inp is None:
-        reason = _reason(oiio.geterror())
+        reason = _reason(_geterror(oiio))
         raise ImageReadError(f"cannot read {path!r} as {fmt_name}: {reason}")
     try:
         if (subimage, miplevel) != (0, 0) and not inp.seek_subimage(subimage, miplevel):
-            inp.geterror()
+            _geterror(inp)
             raise ImageReadError(f"{path!r} has no subimage {subimage} at mip level {miplevel}")
         spec = inp.spec()
         if spec.deep or spec.depth > 1:
@@ -437,12 +446,12 @@ def read_image(
                      4 * int(spec.width) * int(spec.height) * (int(spec.nchannels) + 6))
         pixels = inp.read_image(subimage, miplevel, 0, spec.nchannels, oiio.FLOAT)
         if pixels is None or inp.has_error:
-            reason = _reason(inp.geterror())
+            reason = _reason(_geterror(inp))
             raise ImageReadError(f"cannot read {path!r}: the file is truncated or corrupt ({reason})")
         miplevels = 1
         while inp.seek_subimage(subimage, miplevels):
             miplevels += 1
-        inp.geterror()
+        _geterror(inp)
         file_format = inp.format_name()
     finally:
         inp.close()
@@ -652,11 +661,11 @@ def _write_to_temp(path: str, folder: str, arr: np.ndarray, *, exposure: float, 
     try:
         ok = buf.write(tmp, dtype, fmt_name)
         if not ok:
-            raise ImageWriteError(f"cannot write {path!r}: {_reason(buf.geterror())}")
+            raise ImageWriteError(f"cannot write {path!r}: {_reason(_geterror(buf))}")
         # Reopen the header: OpenImageIO can report success for a file it did not write.
         check = oiio.ImageInput.open(tmp)
         if check is None:
-            raise ImageWriteError(f"cannot write {path!r}: the written file does not read back ({_reason(oiio.geterror())})")
+            raise ImageWriteError(f"cannot write {path!r}: the written file does not read back ({_reason(_geterror(oiio))})")
         good = (check.spec().width, check.spec().height) == (pixels.shape[1], pixels.shape[0])
         check.close()
         if not good:
