@@ -412,6 +412,8 @@ def test_usage_errors_and_warnings_are_one_line(capsys, sky, tmp_path, monkeypat
     assert rc == 2 and len(err) == 1 and "--to" in err[0], err
     rc, _, err = cli(capsys)
     assert rc == 2 and len(err) == 1, err
+    rc, _, err = cli(capsys, "convert", sky, "o.exr", "--to", "cube", "--bogus")
+    assert rc == 2 and len(err) == 1 and err[0].startswith("envmap-jax convert: error: unrecognized"), err
     from envmap_jax.io import write_image
 
     grey = tmp_path / "grey.exr"

@@ -152,7 +152,10 @@ def main(argv: list[str] | None = None) -> int:
     0 done, 2 bad input (one line on stderr), 1 internal error, 128 + N on signal N."""
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args, extra = parser.parse_known_args(argv)
+        if extra:  # argparse would name the top-level parser: name the command
+            raise _UsageExit(f"envmap-jax {args.command}: error: unrecognized arguments: {' '.join(extra)} "
+                             f"(see envmap-jax {args.command} --help)")
     except _UsageExit as e:
         print(str(e), file=sys.stderr)
         return 2
