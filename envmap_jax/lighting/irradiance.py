@@ -40,10 +40,20 @@ from jaxtyping import Array, Float
 from ..maps import cubemap as _cube
 from ..maps.cubemap import CubeMap
 from ..maps.latlong import LatLong
-from ..maps.sphere import fibonacci_sphere
+from ..maps.sphere import fibonacci_sphere, safe_normalize
 from . import sh as _sh
-from .lights import Lights, _map_blocks, brightest_texel_lights, shade_lights
-from .sh import env_texels, sh_eval, sh_order_of, sh_project, sh_window, tree_sum
+from . import quadrature as _quad
+from .lights import Lights, brightest_texel_lights, shade_lights
+from .quadrature import env_texels, map_blocks as _map_blocks, tree_sum
+from .sh import (
+    clamped_cosine_kernel,
+    clamped_cosine_sh,
+    sh_eval,
+    sh_order_of,
+    sh_project,
+    sh_window,
+    zonal_kernel_coeffs,
+)
 
 __all__ = [
     "clamped_cosine_sh",
@@ -68,38 +78,8 @@ __all__ = [
 # The clamped cosine in SH
 
 
-@functools.lru_cache(maxsize=256)
-def clamped_cosine_sh(l: int) -> float:
-    """``A_l = 2 pi int_0^1 x P_l(x) dx``: the Funk-Hecke factor of ``max(0, cos)`` (module doc)."""
-    l = int(l)
-    if l == 0:
-        return math.pi
-    if l == 1:
-        return 2.0 * math.pi / 3.0
-    if l % 2:
-        return 0.0
-    h = l // 2
-    # l! / (2^l (h!)^2) via log-gamma: stable for large l.
-    ratio = math.exp(math.lgamma(l + 1) - l * math.log(2.0) - 2.0 * math.lgamma(h + 1))
-    sign = -1.0 if (h % 2 == 0) else 1.0  # (-1)^(h - 1)
-    return 2.0 * math.pi * sign * ratio / ((l + 2.0) * (l - 1.0))
-
-
 def _a_per_coeff(order: int) -> np.ndarray:
-    band = _sh._band_of_index(order)
-    return np.asarray([clamped_cosine_sh(int(l)) for l in band])
-
-
-def clamped_cosine_kernel(order: int, x, window: str | None = None) -> np.ndarray:
-    """Order-``order`` SH approximation of ``max(0, x)``: ``sum_l (2l+1)/(4 pi) A_l w_l P_l(x)``.
-
-    This is the SH irradiance of a unit directional light at angle ``acos(x)`` from the
-    normal (float64 numpy).
-    """
-    x = np.asarray(x, np.float64)
-    w = _sh.sh_band_window(order, window or "none")
-    coef = [(2 * l + 1) / (4 * np.pi) * clamped_cosine_sh(l) * w[l] for l in range(order + 1)]
-    return np.polynomial.legendre.legval(x, coef)
+    return zonal_kernel_coeffs(order)
 
 
 def _rh_constants() -> tuple[float, float, float, float, float]:
@@ -199,7 +179,7 @@ def irradiance_exact(
     flat = normals.reshape(-1, 3).astype(dtype)
     t = values.shape[0]
     tb = min(texel_block, t)
-    nbt, tp = _sh._block_rows(t, tb)
+    nbt, tp = _quad._block_rows(t, tb)
     power = values * jnp.asarray(omega_np, dtype)[:, None]
     dirs = jnp.asarray(dirs_np, dtype)
     if tp != t:
@@ -283,7 +263,7 @@ def eval_irradiance_model(model: IrradianceModel, normals: Float[Array, "... 3"]
 @functools.lru_cache(maxsize=32)
 def _cell_index_np(kind: str, shape: tuple, cells: int) -> np.ndarray:
     """Index of the cube-grid cell (face size ``cells``) containing each texel centre."""
-    dirs, _ = _sh._texel_geometry_np(kind, shape)
+    dirs, _ = _quad.texel_geometry(kind, shape)
     face, sc, tc, ma = _cube._face_select(dirs[:, 0], dirs[:, 1], dirs[:, 2], np)
     j = np.clip(np.floor((sc / ma + 1.0) * 0.5 * cells), 0, cells - 1).astype(np.int64)
     i = np.clip(np.floor((tc / ma + 1.0) * 0.5 * cells), 0, cells - 1).astype(np.int64)
@@ -296,8 +276,6 @@ def _grid_from_moments(moments, xp):
     lw = np.asarray(_LUM if c == 3 else np.full(c, 1.0 / c))
     lum_v = moments @ (xp.asarray(lw, moments.dtype) if xp is jnp else lw)
     if xp is jnp:
-        from ..maps.sphere import safe_normalize
-
         d = safe_normalize(lum_v)
     else:
         nrm = np.linalg.norm(lum_v, axis=-1, keepdims=True)
@@ -320,7 +298,7 @@ def grid_lights(env, cells: int, exclude=None) -> Lights:
     (those already represented as texel lights). Differentiable in the map.
     """
     dirs_np, omega_np, values = env_texels(env)
-    kind, shape, _ = _sh._layout(env)
+    kind, shape, _ = _quad.map_layout(env)
     idx = jnp.asarray(_cell_index_np(kind, shape, int(cells)))
     power = values * jnp.asarray(omega_np, values.dtype)[:, None]
     if exclude is not None:
@@ -356,10 +334,10 @@ def fit_irradiance_model(
             jnp.concatenate([lights.directions, g.directions]), jnp.concatenate([lights.intensities, g.intensities])
         )
         return IrradianceModel(all_lights, jnp.zeros((0, chans), values.dtype), -1, int(num_lights), int(grid), tuple(report))
-    kind, shape, _ = _sh._layout(env)
+    kind, shape, _ = _quad.map_layout(env)
     sel = _irradiance_bands(order)
     w = jnp.asarray(_projection_weights_sel(kind, shape, order), values.dtype)
-    coeff_sel = _sh.blocked_weighted_sum(w, residual)
+    coeff_sel = _quad.blocked_weighted_sum(w, residual)
     scale = _a_per_coeff(order)[sel]
     if window:
         scale = scale * sh_window(order, window)[sel]
@@ -372,7 +350,7 @@ def fit_irradiance_model(
 def _projection_weights_sel(kind: str, shape: tuple, order: int) -> np.ndarray:
     """float32 ``Y_k(w_t) Omega_t`` for the irradiance bands only (cached)."""
     sel = _irradiance_bands(order)
-    dirs, omega = _sh._texel_geometry_np(kind, shape)
+    dirs, omega = _quad.texel_geometry(kind, shape)
     y = _sh._sh_eval_np(order, dirs)[:, sel]
     return (y * omega[:, None]).astype(np.float32)
 
@@ -436,7 +414,7 @@ def irradiance_auto(
             "irradiance_auto chooses its structure from the map's values, which are not known under "
             "jit/grad; pass num_lights= and order= (e.g. from irradiance_auto(env).describe())"
         )
-    kind, shape, _ = _sh._layout(env)
+    kind, shape, _ = _quad.map_layout(env)
     t = values.shape[0]
     vals64 = np.asarray(values, np.float64)
     power = vals64 * omega_np[:, None]

@@ -33,7 +33,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..maps.sphere import safe_normalize
-from .sh import env_texels
+from .quadrature import env_texels, map_blocks as _map_blocks
 
 __all__ = [
     "Lights",
@@ -136,18 +136,6 @@ def shade_lights(
 
     out = _map_blocks(one_block, flat, block)
     return out.reshape(batch + (lights.intensities.shape[-1],))
-
-
-def _map_blocks(fn, rows: Float[Array, "N D"], block: int):
-    """``fn`` applied to row blocks of ``rows`` (lax.map, padded), concatenated back to N rows."""
-    n = rows.shape[0]
-    if n <= block:
-        return fn(rows)
-    nb = -(-n // block)
-    pad = nb * block - n
-    padded = jnp.concatenate([rows, jnp.broadcast_to(rows[:1], (pad,) + rows.shape[1:])]) if pad else rows
-    out = jax.lax.map(fn, padded.reshape((nb, block) + rows.shape[1:]))
-    return out.reshape((nb * block,) + out.shape[2:])[:n]
 
 
 # --------------------------------------------------------------------------------------

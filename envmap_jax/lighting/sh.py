@@ -27,17 +27,19 @@ projections of maps with 3e5 suns keep ~1e-7 relative accuracy.
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ..maps import cubemap as _cube
-from ..maps import latlong as _ll
-from ..maps.cubemap import CubeMap, CubeMip
-from ..maps.latlong import LatLong
 from ..maps.sphere import safe_normalize
+from .quadrature import blocked_weighted_sum, env_texels, map_layout, texel_geometry, tree_sum
+
+# Older private names, kept for callers outside this package.
+_layout = map_layout
+_texel_geometry_np = texel_geometry
 
 __all__ = [
     "num_coeffs",
@@ -53,6 +55,9 @@ __all__ = [
     "sh_band_window",
     "apply_sh_window",
     "env_texels",
+    "clamped_cosine_sh",
+    "clamped_cosine_kernel",
+    "zonal_kernel_coeffs",
 ]
 
 
@@ -129,85 +134,6 @@ def _sh_eval_np(order: int, dirs: np.ndarray) -> np.ndarray:
     """float64 numpy version of :func:`sh_eval` for unit ``dirs``."""
     d = np.asarray(dirs, np.float64)
     return np.stack(_sh_basis(int(order), d[..., 0], d[..., 1], d[..., 2], np), axis=-1)
-
-
-# --------------------------------------------------------------------------------------
-# Texels of a map as (direction, solid angle, radiance) lists
-
-
-@functools.lru_cache(maxsize=16)
-def _texel_geometry_np(kind: str, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """float64 (T, 3) unit texel directions and (T,) exact solid angles of a map layout."""
-    if kind == "cube":
-        size = shape[0]
-        return _cube._texel_grid_np(size).reshape(-1, 3), _cube._solid_angles_np(size).reshape(-1)
-    h, w = shape
-    return _ll._texel_grid_np(h, w).reshape(-1, 3), _ll._solid_angles_np(h, w).reshape(-1)
-
-
-def _layout(env) -> tuple[str, tuple[int, ...], Float[Array, "T C"]]:
-    """Layout key, its shape and the flattened (T, C) radiance of a CubeMap/LatLong."""
-    if isinstance(env, CubeMip):
-        env = env.levels[0]
-    if isinstance(env, CubeMap):
-        return "cube", (env.faces.shape[1],), env.faces.reshape(-1, env.faces.shape[-1])
-    if isinstance(env, LatLong):
-        h, w, c = env.image.shape
-        return "latlong", (h, w), env.image.reshape(-1, c)
-    raise TypeError(
-        f"expected a CubeMap or LatLong map, not {type(env).__name__}; resample it with "
-        "envmap_jax.maps.convert.to_cube first"
-    )
-
-
-def env_texels(env) -> tuple[np.ndarray, np.ndarray, Float[Array, "T C"]]:
-    """Texel directions (T, 3) and exact solid angles (T,) (float64 numpy) and radiance (T, C).
-
-    For a ``CubeMap`` (faces in OpenGL order, rows top first) or a ``LatLong`` map; the
-    solid angles are the exact ones of ``maps.cubemap.texel_solid_angles`` /
-    ``maps.latlong.texel_solid_angles`` and sum to 4 pi.
-    """
-    kind, shape, values = _layout(env)
-    dirs, omega = _texel_geometry_np(kind, shape)
-    return dirs, omega, values
-
-
-# --------------------------------------------------------------------------------------
-# Accurate float32 sums
-
-
-def tree_sum(x: Float[Array, "N ..."]) -> Float[Array, "..."]:
-    """Sum over axis 0 by a pairwise tree (error ~ log2(N) eps instead of ~N eps)."""
-    while x.shape[0] > 1:
-        if x.shape[0] % 2:
-            x = jnp.concatenate([x, jnp.zeros_like(x[:1])], axis=0)
-        x = x[0::2] + x[1::2]
-    return x[0]
-
-
-def _block_rows(n: int, block: int) -> tuple[int, int]:
-    """Number of blocks and padded length for splitting ``n`` rows into ``block``-sized blocks."""
-    nb = max(1, -(-n // block))
-    return nb, nb * block
-
-
-def blocked_weighted_sum(
-    weights: Float[Array, "T K"], values: Float[Array, "T C"], block: int = 512
-) -> Float[Array, "K C"]:
-    """``weights^T @ values`` summed in blocks of ``block`` rows, blocks added pairwise.
-
-    Each block is one small matmul (error ~ block * eps at worst); the block results are
-    added by :func:`tree_sum`, so the total error grows like ``log2(T / block)``, not ``T``.
-    """
-    t = weights.shape[0]
-    nb, tp = _block_rows(t, block)
-    if tp != t:
-        weights = jnp.concatenate([weights, jnp.zeros((tp - t,) + weights.shape[1:], weights.dtype)])
-        values = jnp.concatenate([values, jnp.zeros((tp - t,) + values.shape[1:], values.dtype)])
-    wb = weights.reshape(nb, block, -1)
-    vb = values.reshape(nb, block, -1)
-    partial = jnp.einsum("btk,btc->bkc", wb, vb, precision=jax.lax.Precision.HIGHEST)
-    return tree_sum(partial)
 
 
 # --------------------------------------------------------------------------------------
@@ -303,8 +229,6 @@ def sh_rotate(coeffs: Float[Array, "K C"], rotation: Float[Array, "3 3"]) -> Flo
 @functools.lru_cache(maxsize=64)
 def _nonneg_heat_parameter(order: int) -> float:
     """Smallest ``t`` with ``sum_l (2l+1) A_l e^{-t l(l+1)} P_l(x) >= 0`` on [-1, 1] (float64)."""
-    from .irradiance import clamped_cosine_sh  # local: irradiance imports this module
-
     a = np.asarray([clamped_cosine_sh(l) for l in range(order + 1)])
     xs = np.cos(np.linspace(0.0, np.pi, 4001))
     pl = np.stack([np.polynomial.legendre.Legendre.basis(l)(xs) for l in range(order + 1)], axis=1)
@@ -370,3 +294,46 @@ def apply_sh_window(coeffs: Float[Array, "K C"], kind: str = "hann", width: floa
     """``coeffs * window[:, None]`` for the window of :func:`sh_window`."""
     order = sh_order_of(coeffs.shape[0])
     return coeffs * jnp.asarray(sh_window(order, kind, width), coeffs.dtype)[:, None]
+
+
+# --------------------------------------------------------------------------------------
+# Zonal kernels (Funk-Hecke): a kernel k(n . w) acts on band l as the factor
+# A_l = 2 pi int_{-1}^{1} k(x) P_l(x) dx.
+
+
+@functools.lru_cache(maxsize=256)
+def clamped_cosine_sh(l: int) -> float:
+    """``A_l = 2 pi int_0^1 x P_l(x) dx``: the Funk-Hecke factor of ``max(0, cos)``.
+
+    ``A_0 = pi``, ``A_1 = 2 pi / 3``, ``A_l = 0`` for odd ``l > 1`` and for even ``l``
+    ``A_l = 2 pi (-1)^(l/2 - 1) / ((l + 2)(l - 1)) * l! / (2^l ((l/2)!)^2)`` (Ramamoorthi &
+    Hanrahan 2001), computed through log-gamma so large ``l`` stay finite.
+    """
+    l = int(l)
+    if l == 0:
+        return math.pi
+    if l == 1:
+        return 2.0 * math.pi / 3.0
+    if l % 2:
+        return 0.0
+    h = l // 2
+    ratio = math.exp(math.lgamma(l + 1) - l * math.log(2.0) - 2.0 * math.lgamma(h + 1))
+    sign = -1.0 if (h % 2 == 0) else 1.0  # (-1)^(h - 1)
+    return 2.0 * math.pi * sign * ratio / ((l + 2.0) * (l - 1.0))
+
+
+def zonal_kernel_coeffs(order: int) -> np.ndarray:
+    """Per-coefficient clamped-cosine factors ``A_l`` (repeated over m), ((order+1)^2,) float64."""
+    return np.asarray([clamped_cosine_sh(int(l)) for l in _band_of_index(order)])
+
+
+def clamped_cosine_kernel(order: int, x, window: str | None = None) -> np.ndarray:
+    """Order-``order`` SH approximation of ``max(0, x)``: ``sum_l (2l+1)/(4 pi) A_l w_l P_l(x)``.
+
+    This is the SH irradiance of a unit directional light at angle ``acos(x)`` from the
+    normal (float64 numpy).
+    """
+    x = np.asarray(x, np.float64)
+    w = sh_band_window(order, window or "none")
+    coef = [(2 * l + 1) / (4 * np.pi) * clamped_cosine_sh(l) * w[l] for l in range(order + 1)]
+    return np.polynomial.legendre.legval(x, coef)

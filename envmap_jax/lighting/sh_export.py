@@ -31,8 +31,8 @@ import numpy as np
 
 from ..maps import cubemap as _cube
 from ..maps.cubemap import CubeMap
-from .irradiance import clamped_cosine_sh, irradiance, irradiance_auto
-from .sh import sh_project
+from .irradiance import irradiance, irradiance_auto
+from .sh import clamped_cosine_sh, sh_project
 
 __all__ = [
     "sh_to_threejs",

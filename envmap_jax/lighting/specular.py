@@ -58,6 +58,8 @@ __all__ = [
     "lobe_width",
     "ggx_d",
     "hammersley",
+    "prefilter_ggx_rotated",
+    "mip_sampler",
 ]
 
 
@@ -475,3 +477,92 @@ def ggx_split_sum_fresnel(
     pref = _mip_sampler(mip)(r_dir, roughness_to_lod(mip, rough))
     w = split_sum_lookup(jnp.asarray(fresnel_table, n.dtype), n_dot_v, rough)
     return pref * (w @ jnp.asarray(fresnel_at_nodes, n.dtype))
+
+
+# --------------------------------------------------------------------------------------
+# Prefiltering with points rotated per texel (for smooth residual maps)
+
+
+@functools.lru_cache(maxsize=16)
+def _texel_shifts_np(size: int) -> np.ndarray:
+    """Per-texel Cranley-Patterson shifts (6 S^2, 2) from the R2 sequence (Roberts 2018):
+    neighbouring texels get well-spread shifts, so no two see the same sample pattern."""
+    g = 1.32471795724474602596
+    t = np.arange(6 * size * size, dtype=np.float64)
+    return np.mod(0.5 + t[:, None] * np.array([1.0 / g, 1.0 / (g * g)]), 1.0)
+
+
+def prefilter_ggx_rotated(cube: CubeMap, roughness: float, size: int, samples: int = 32, chunk: int = 8,
+                          lod_bias: float = 0.5) -> PrefilteredCube:
+    """One GGX-prefiltered level (face ``size``, perceptual ``roughness`` > 0) of ``cube``.
+
+    The same lobe as :func:`prefilter_ggx` (``n = v = R``, Smith weight ``G1(l)``):
+    ``samples`` GGX half vectors per texel with filtered importance sampling (each sample
+    reads the source mip whose texel solid angle matches ``4 / (samples D(h))``), but the
+    Hammersley points are Cranley-Patterson shifted *per texel* (:func:`_texel_shifts_np`),
+    so the error is noise at texel scale rather than the same pattern (a "star" of copies
+    of a bright source) everywhere. ``size`` must be a mip size of ``cube``. Linear in
+    ``cube``; returns a one-level :class:`PrefilteredCube`.
+    """
+    if not roughness > 0.0:
+        raise ValueError(f"roughness must be > 0 for prefiltering; got {roughness}")
+    sizes = {cube.size >> k for k in range(cube.size.bit_length()) if cube.size % (1 << k) == 0}
+    if size not in sizes:
+        raise ValueError(f"size {size} is not a mip size of a face of {cube.size}")
+    faces = _prefilter_rotated_faces(cube.faces, float(roughness), int(size), int(samples), int(chunk),
+                                     float(lod_bias))
+    return PrefilteredCube((CubeMap(faces),), (float(roughness),))
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4, 5))
+def _prefilter_rotated_faces(faces, roughness, size, samples, chunk, lod_bias):
+    dtype = faces.dtype
+    source = mipmap(CubeMap(faces))
+    base = source.levels[0].size
+    alpha = roughness * roughness
+    a2 = alpha * alpha
+    chunk = max(1, min(chunk, samples))
+    nchunks = -(-samples // chunk)
+    u = np.zeros((nchunks * chunk, 2))
+    u[:samples] = hammersley(samples)
+    valid = np.zeros(nchunks * chunk)
+    valid[:samples] = 1.0
+    pts = jnp.asarray(u.reshape(nchunks, chunk, 2), dtype)
+    val = jnp.asarray(valid.reshape(nchunks, chunk), dtype)
+    shift = jnp.asarray(_texel_shifts_np(size), dtype)[:, None, :]
+    sample = _mip_sampler(source)
+    nrm = _cube.texel_directions(size, dtype).reshape(-1, 3)
+    t, b = frame(nrm)
+    omega_p = 4.0 * np.pi / (6.0 * base * base)
+
+    def body(carry, xs):
+        acc, wsum = carry
+        p, ok = xs
+        uu = jnp.mod(p[None] + shift, 1.0)  # (T, chunk, 2)
+        cos_h = jnp.sqrt((1.0 - uu[..., 0]) / (1.0 + (a2 - 1.0) * uu[..., 0]))
+        sin_h = jnp.sqrt(jnp.maximum(0.0, 1.0 - cos_h * cos_h))
+        phi = 2.0 * jnp.pi * uu[..., 1]
+        hx, hy = sin_h * jnp.cos(phi), sin_h * jnp.sin(phi)
+        n_dot_l = 2.0 * cos_h * cos_h - 1.0
+        # l = 2 (n.h) h - n in world space.
+        l = (2.0 * cos_h[..., None]) * (hx[..., None] * t[:, None] + hy[..., None] * b[:, None]
+                                        + cos_h[..., None] * nrm[:, None]) - nrm[:, None]
+        c = jnp.clip(n_dot_l, 1e-6, 1.0)
+        g1 = 2.0 * c / (c + jnp.sqrt(a2 + (1.0 - a2) * c * c))
+        w = jnp.where(n_dot_l > 0.0, g1, 0.0) * ok[None]
+        den = sin_h * sin_h + a2 * cos_h * cos_h
+        d = a2 / (jnp.pi * den * den)
+        lod = jnp.maximum(0.5 * jnp.log2(4.0 / (samples * d * omega_p)) + lod_bias, 0.0)
+        vals = sample(l, lod)
+        return (acc + jnp.einsum("tkc,tk->tc", vals, w), wsum + w.sum(-1)), None
+
+    chans = faces.shape[-1]
+    init = (jnp.zeros((nrm.shape[0], chans), dtype), jnp.zeros((nrm.shape[0],), dtype))
+    (acc, wsum), _ = jax.lax.scan(body, init, (pts, val))
+    return (acc / jnp.maximum(wsum, 1e-30)[:, None]).reshape(6, size, size, chans)
+
+
+def mip_sampler(mip: CubeMip):
+    """A trilinear sampler ``f(dirs (..., 3), lod (...)) -> (..., C)`` over ``mip``, with its
+    padded tables built once (use it inside loops rather than ``maps.lookup_lod``)."""
+    return _mip_sampler(mip)

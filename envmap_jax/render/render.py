@@ -20,6 +20,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..errors import CameraError, ImageReadError, ShapeError
+from ..lighting.split_specular import prefilter_split
 from . import camera as _cam
 from . import geometry as _geo
 from . import shading as _sh
@@ -205,7 +206,12 @@ def render(
         method == "fast" and material.kind != "diffuse"
     )
     if needs_prefilter and prefiltered is None:
-        prefiltered = _sh.prefilter_for_split_sum(env)
+        if _concrete(env, material.roughness) and np.ndim(material.roughness) == 0:
+            # Lights + residual (lighting.split_specular): the sun shaded exactly, only the
+            # smooth residual prefiltered, at this material's roughness alone.
+            prefiltered = prefilter_split(env, float(material.roughness))
+        else:
+            prefiltered = _sh.prefilter_for_split_sum(env)
     irr_map = None
     if material.kind in ("diffuse", "plastic") and irradiance_method == "auto":
         irr_map = _irradiance_cube(env)

@@ -150,6 +150,7 @@ import math as _math  # noqa: E402
 import jax as _jax  # noqa: E402
 import numpy as _np  # noqa: E402
 
+from ..lighting.split_specular import SplitSpecular, shade_lights_ggx  # noqa: E402
 from ..maps.lookup import lookup as _lookup  # noqa: E402
 from ..maps.sphere import dot as _dot, frame as _frame, reflect as _reflect, safe_normalize as _safe_normalize  # noqa: E402
 
@@ -296,6 +297,61 @@ def shade_ggx_reference(
     return acc / total * _front(gbuf)
 
 
+def shade_ggx_fis(
+    mip,
+    gbuf,
+    material,
+    num_samples: int = 16,
+    key: _jax.Array | None = None,
+    lod_bias: float = 0.0,
+) -> Float[Array, "... C"]:
+    """GGX reflection of a smooth map by filtered importance sampling (Krivanek & Colbert 2008).
+
+    The estimator of :func:`shade_ggx_reference` (visible normals, ``F(v.h) G1(l) L(l)``,
+    so no ``n = v = R`` assumption and ``n . l <= 0`` contributes nothing), but each of the
+    ``num_samples`` samples reads the mip chain ``mip`` (a ``CubeMip``) at the level whose
+    texel solid angle matches the sample's, ``lod = 0.5 log2(Omega_s / Omega_0) + lod_bias``,
+    ``Omega_s = 1 / (N pdf(l))``, ``pdf(l) = G1(v) D(h) / (4 n.v)``, ``Omega_0`` the finest
+    texel's. The Hammersley points are Cranley-Patterson shifted per shading point (by
+    ``key``, default a fixed key), so what error remains is noise, not a pattern.
+    Differentiable in the map, roughness and Fresnel.
+    """
+    from ..lighting.specular import mip_sampler
+
+    n, v = gbuf.normal, gbuf.view
+    t, b = _frame(n)
+    v_local = jnp.stack([_dot(v, t), _dot(v, b), _dot(v, n)], -1)
+    batch = n.shape[:-1]
+    base = jnp.asarray(hammersley(num_samples), n.dtype)
+    key = _jax.random.PRNGKey(0) if key is None else key
+    shift = _jax.random.uniform(key, batch + (2,), n.dtype)
+    alpha = material.roughness * material.roughness
+    a2 = alpha * alpha
+    sample = mip_sampler(mip)
+    size0 = mip.levels[0].size
+    omega0 = 4.0 * _math.pi / (6.0 * size0 * size0)
+    nv = jnp.clip(v_local[..., 2], 1e-4, 1.0)
+    g1v = smith_g1(nv, alpha)
+
+    def body(acc, pt):
+        u = jnp.mod(pt + shift, 1.0)
+        h = sample_ggx_vndf(v_local, alpha, u)
+        vdoth = _dot(v_local, h)
+        l_local = 2.0 * vdoth[..., None] * h - v_local
+        weight = fresnel(material, vdoth) * smith_g1(l_local[..., 2], alpha)[..., None]
+        cos_h = h[..., 2]
+        den = (1.0 - cos_h * cos_h) + a2 * cos_h * cos_h
+        d = a2 / (_math.pi * jnp.maximum(den * den, 1e-30))
+        pdf = g1v * d / (4.0 * nv)
+        lod = 0.5 * jnp.log2(1.0 / (num_samples * jnp.maximum(pdf, 1e-30) * omega0)) + lod_bias
+        l_world = l_local[..., 0:1] * t + l_local[..., 1:2] * b + l_local[..., 2:3] * n
+        return acc + weight * sample(l_world, jnp.maximum(lod, 0.0)), None
+
+    chans = mip.levels[0].channels
+    acc, _ = _jax.lax.scan(body, jnp.zeros(batch + (chans,), n.dtype), base)
+    return acc / num_samples * _front(gbuf)
+
+
 def _to_cube(env, size: int | None = None):
     """``env`` as a CubeMap (a LatLong of height H becomes faces of the power of two >= H/2)."""
     from ..maps.cubemap import CubeMap
@@ -348,7 +404,7 @@ def prefilter_for_split_sum(env, size: int | None = None, **kwargs):
 _FRESNEL_NODES = 33
 
 
-def shade_ggx_split_sum(env, gbuf, material, prefiltered=None, table=None, table_size: int = 32) -> Float[Array, "... C"]:
+def shade_ggx_split_sum(env, gbuf, material, prefiltered=None, table=None, table_size: int = 32, key=None) -> Float[Array, "... C"]:
     """Fast GGX reflection with the split-sum approximation (Karis 2013), by the lighting stage.
 
     ``L_o ~= Lpre(r, roughness) sum_m W_m(n.v, roughness) F(c_m)``: ``Lpre`` the
@@ -364,6 +420,19 @@ def shade_ggx_split_sum(env, gbuf, material, prefiltered=None, table=None, table
 
     if prefiltered is None:
         prefiltered = prefilter_for_split_sum(env)
+    if isinstance(prefiltered, SplitSpecular):
+        # Lights + residual: the residual by the split sum, the lights by the exact BRDF.
+        if prefiltered.prefiltered is None:
+            spec = shade_ggx_fis(prefiltered.residual, gbuf, material, prefiltered.num_samples, key)
+        else:
+            if table is None:
+                table = jnp.asarray(_spec._fresnel_table_np(table_size, _FRESNEL_NODES, 8192, "separable"))
+            nodes = _spec.fresnel_nodes(table.shape[-1], gbuf.normal.dtype)
+            spec = _spec.ggx_split_sum_fresnel(prefiltered.prefiltered, table, gbuf.normal, gbuf.view,
+                                               material.roughness, fresnel(material, nodes)) * _front(gbuf)
+        spec = spec + shade_lights_ggx(prefiltered.lights, gbuf.normal, gbuf.view, material.roughness,
+                                       lambda c: fresnel(material, c), prefiltered.num_points)
+        return spec * _front(gbuf)
     if table is not None and table.shape[-1] == 2:
         f0 = fresnel(material, jnp.ones(gbuf.normal.shape[:-1], gbuf.normal.dtype))
         spec = _spec.ggx_split_sum(prefiltered, table, gbuf.normal, gbuf.view, material.roughness, f0)
@@ -469,7 +538,7 @@ def _specular(env, gbuf, material, method, num_samples, key, prefiltered, filter
     if method == "reference":
         return shade_ggx_reference(env, gbuf, material, num_samples, key, filter=filter)
     if method == "fast":
-        return shade_ggx_split_sum(env, gbuf, material, prefiltered)
+        return shade_ggx_split_sum(env, gbuf, material, prefiltered, key=key)
     raise ValueError(f"unknown shading method {method!r}; use 'fast', 'reference' or 'mirror'")
 
 

@@ -1,0 +1,225 @@
+"""Glossy (GGX) shading with the lights + residual split (:mod:`.split`).
+
+    L_o(v) = sum_j int_{disc j} f(v, l) (n . l) L_j dl  +  split_sum(residual)
+
+- **Lights**: the exact GGX BRDF of Mitsuba's ``roughconductor``,
+  ``f (n.l) = F(v.h) D(h) G1(v) G1(l) / (4 n.v)`` (separable Smith, ``D`` GGX with
+  ``alpha = roughness^2``), integrated over each disc by ``K`` stratified points: equal
+  solid-angle cells of the cap (``cos theta_k = 1 - (k + 1/2)/K (1 - cos a)``, golden-angle
+  azimuths), each carrying ``i_j / K``. ``n . l <= 0`` gives nothing (``G1(l) = 0``): a
+  sun below the surface's horizon, such as one behind a ball seen at its silhouette, is
+  not reflected. ``K`` follows the ratio of the disc's radius to the lobe's width
+  (:func:`disc_point_count`).
+- **Residual**: smooth, so prefiltered at low resolution with few samples
+  (:func:`envmap_jax.lighting.specular.prefilter_ggx_rotated`, points rotated per texel)
+  and shaded with the Fresnel-aware split-sum table.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ..maps.convert import to_cube
+from ..maps.cubemap import CubeMap, CubeMip, mipmap
+from ..maps.sphere import dot, frame, safe_normalize
+from .lights import Lights
+from .specular import PrefilteredCube, lobe_width, prefilter_ggx_rotated
+from .split import DEFAULT_CONTRAST, DEFAULT_MAX_LIGHTS, LightSplit, find_light_clusters, split_lights
+
+__all__ = [
+    "SplitSpecular",
+    "cap_points",
+    "disc_point_count",
+    "shade_lights_ggx",
+    "prefilter_split",
+    "residual_face_size",
+    "residual_sample_count",
+]
+
+
+def cap_points(num: int) -> np.ndarray:
+    """``num`` stratified points of a unit cap as ``(u, phi)``: ``u`` in (0, 1) the fraction of
+    the cap's ``1 - cos a`` (equal solid angle per point), ``phi`` golden-angle azimuths."""
+    k = np.arange(num, dtype=np.float64)
+    return np.stack([(k + 0.5) / num, np.mod(k * np.pi * (3.0 - np.sqrt(5.0)), 2.0 * np.pi)], -1)
+
+
+def disc_point_count(radius: float, roughness: float) -> int:
+    """Points per disc, a power of two in [1, 256]: ``(8 a / w)^2`` for a disc of radius ``a``
+    and a lobe of half width ``w`` (:func:`lobe_width`), at least 4 for a disc wider than
+    ``w / 100`` (one point suffices for a directional light)."""
+    w = max(lobe_width(max(float(roughness), 1e-3)), 1e-6)
+    need = (8.0 * float(radius) / w) ** 2
+    if float(radius) > 0.01 * w:
+        need = max(need, 4.0)
+    k = 1
+    while k < need and k < 256:
+        k *= 2
+    return k
+
+
+def _ggx_lobe(n, v, l, alpha):
+    """``D(h) G1(v) G1(l) / (4 n.v)`` for unit n, v, l (..., 3); 0 where n.l <= 0 or n.v <= 0."""
+    a2 = alpha * alpha
+    h = safe_normalize(v + l)
+    c = dot(n, h)
+    s2 = jnp.sum(jnp.cross(n, h) ** 2, axis=-1)  # sin^2 without 1 - c^2 cancellation
+    den = s2 + a2 * c * c
+    d = a2 / (jnp.pi * jnp.maximum(den * den, 1e-30))
+    nv, nl = dot(n, v), dot(n, l)
+
+    def g1(mu):
+        m = jnp.clip(mu, 1e-6, 1.0)
+        return 2.0 * m / (m + jnp.sqrt(a2 + (1.0 - a2) * m * m))
+
+    ok = (nl > 0.0) & (nv > 0.0) & (c > 0.0)
+    val = d * g1(nv) * g1(nl) / (4.0 * jnp.maximum(nv, 1e-6))
+    return jnp.where(ok, val, 0.0), dot(v, h)
+
+
+def shade_lights_ggx(
+    lights: Lights,
+    normals: Float[Array, "... 3"],
+    views: Float[Array, "... 3"],
+    roughness,
+    fresnel,
+    num_points: int = 16,
+) -> Float[Array, "... C"]:
+    """Radiance reflected from disc ``lights`` by a GGX surface (module doc).
+
+    Arguments:
+        lights: :class:`Lights` (``intensities`` = radiance x solid angle, ``angular_radius``).
+        normals, views: unit normals and directions toward the eye (..., 3).
+        roughness: perceptual roughness (alpha = r^2), scalar or (...).
+        fresnel: ``F(cos)`` -> (..., C) for ``cos = v . h`` (the material's Fresnel and tint).
+        num_points: stratified points per disc (:func:`cap_points`), static.
+
+    Returns (..., C). Differentiable in the lights, the roughness and the Fresnel.
+    """
+    n = jnp.asarray(normals)
+    v = jnp.asarray(views)
+    dtype = lights.intensities.dtype
+    alpha = (jnp.asarray(roughness, dtype) ** 2)[..., None]
+    j = lights.num_lights
+    chans = lights.intensities.shape[-1]
+    out = jnp.zeros(n.shape[:-1] + (chans,), dtype)
+    if j == 0:
+        return out
+    t, b = frame(lights.directions)  # (J, 3)
+    one_minus_cos = 1.0 - jnp.cos(lights.angular_radius)  # (J,)
+    pts = jnp.asarray(cap_points(int(num_points)), dtype)
+    nb, vb = n[..., None, :], v[..., None, :]
+
+    def body(acc, pt):
+        cos_t = 1.0 - pt[0] * one_minus_cos
+        sin_t = jnp.sqrt(jnp.maximum(0.0, 1.0 - cos_t * cos_t))
+        l = (cos_t[:, None] * lights.directions + (sin_t * jnp.cos(pt[1]))[:, None] * t
+             + (sin_t * jnp.sin(pt[1]))[:, None] * b)  # (J, 3)
+        lobe, vdoth = _ggx_lobe(nb, vb, l, alpha)  # (..., J)
+        f = fresnel(jnp.clip(vdoth, 0.0, 1.0))  # (..., J, C)
+        return acc + jnp.einsum("...j,...jc,jc->...c", lobe, f, lights.intensities), None
+
+    acc, _ = jax.lax.scan(body, out, pts)
+    return acc / num_points
+
+
+def residual_face_size(base: int, roughness: float, texels_per_lobe: float = 3.0, min_size: int = 8) -> int:
+    """Face size of the residual's prefiltered level: a power of two with ``texels_per_lobe``
+    texels (of angle ``pi / (2 S)``) across the lobe's half width, within [min_size, base]."""
+    need = texels_per_lobe * (math.pi / 2.0) / max(lobe_width(roughness), 1e-9)
+    size = 1 << int(math.ceil(math.log2(max(need, 1.0))))
+    size = int(min(base, max(min_size, size)))
+    while base % size:
+        size //= 2
+    return max(size, 1)
+
+
+class SplitSpecular(eqx.Module):
+    """What glossy shading of one roughness needs: the :class:`LightSplit`, the residual as
+    a mip chain (``residual``, for filtered importance sampling at shading time) and,
+    optionally, the residual prefiltered at that roughness (``prefiltered``, a one-level
+    :class:`PrefilteredCube` for the split sum). A pytree, differentiable in both parts."""
+
+    split: LightSplit
+    residual: CubeMip
+    prefiltered: PrefilteredCube | None
+    roughness: float = eqx.field(static=True)
+    num_points: int = eqx.field(static=True)
+    num_samples: int = eqx.field(static=True)
+
+    @property
+    def lights(self) -> Lights:
+        return self.split.lights
+
+    def describe(self) -> dict:
+        out = {"roughness": self.roughness, "points_per_light": self.num_points,
+               "residual": "split_sum" if self.prefiltered is not None else "filtered_importance_sampling",
+               "residual_face_size": self.residual.levels[0].size, "residual_samples": self.num_samples}
+        out.update(self.split.clusters.describe())
+        return out
+
+
+def _cube_base_size(env) -> int:
+    if isinstance(env, CubeMap):
+        return env.size
+    # A face of H texels has about the lat-long's texel angle at its centre, finer ones
+    # toward its corners: the residual keeps the map's detail for low roughness.
+    h = int(env.image.shape[0])
+    return int(min(512, max(32, 1 << int(math.ceil(math.log2(max(h, 1)))))))
+
+
+def residual_sample_count(roughness: float) -> int:
+    """Filtered importance samples per shading point for the residual: 16 below r = 0.2
+    (the lobe is narrow, samples agree), 64 above."""
+    return 64
+
+
+def prefilter_split(
+    env,
+    roughness: float,
+    contrast: float | None = DEFAULT_CONTRAST,
+    max_lights: int = DEFAULT_MAX_LIGHTS,
+    residual: str = "fis",
+    samples: int | None = None,
+    clusters=None,
+    base_size: int | None = None,
+) -> SplitSpecular:
+    """Split ``env`` into lights + residual and prepare the residual for ``roughness``.
+
+    Arguments:
+        env: a ``CubeMap`` or ``LatLong``.
+        roughness: perceptual roughness (> 0) of the material to shade.
+        contrast, max_lights: the light criterion (:func:`~envmap_jax.lighting.split.find_light_clusters`).
+        residual: ``"fis"`` (filtered importance sampling of the residual's mip chain at
+            shading time: no ``n = v = R`` assumption) or ``"split_sum"`` (the residual
+            prefiltered at low resolution with points rotated per texel, then the
+            split-sum table).
+        samples: samples per shading point (``"fis"``, default :func:`residual_sample_count`)
+            or per texel (``"split_sum"``, default 32).
+        clusters: found outside jit, makes this jit/grad-able in ``env``.
+        base_size: face of the residual cube (default: the power of two >= H/2 of a
+            lat-long, at most 512; a CubeMap keeps its size).
+    """
+    roughness = float(roughness)
+    if residual not in ("fis", "split_sum"):
+        raise ValueError(f"residual must be 'fis' or 'split_sum'; got {residual!r}")
+    if clusters is None:
+        clusters = find_light_clusters(env, contrast, max_lights)
+    split = split_lights(env, clusters)
+    base = _cube_base_size(env) if base_size is None else int(base_size)
+    res = split.residual if isinstance(split.residual, CubeMap) else to_cube(split.residual, base)
+    pref = None
+    if residual == "split_sum":
+        pref = prefilter_ggx_rotated(res, roughness, residual_face_size(res.size, roughness), samples or 32)
+        nsamp = 0
+    else:
+        nsamp = int(samples or residual_sample_count(roughness))
+    radius = float(np.max(np.asarray(split.lights.angular_radius))) if split.num_lights and not isinstance(
+        split.lights.angular_radius, jax.core.Tracer) else 0.01
+    return SplitSpecular(split, mipmap(res), pref, roughness, disc_point_count(radius, roughness), nsamp)

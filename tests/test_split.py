@@ -1,0 +1,92 @@
+"""Lights + residual split (lighting.split) and GGX shading of disc lights (lighting.split_specular)."""
+
+from __future__ import annotations
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+import pytest
+
+import envmap_jax.maps.procedural as pr
+from envmap_jax.lighting.lights import Lights, luminance
+from envmap_jax.lighting.quadrature import env_texels
+from envmap_jax.lighting.split import find_light_clusters, split_env, split_lights
+from envmap_jax.lighting.split_specular import cap_points, disc_point_count, shade_lights_ggx
+
+
+@pytest.fixture(scope="module")
+def sky():
+    return pr.procedural_sky(64, "latlong")
+
+
+def test_split_keeps_energy_and_finds_the_sun_as_one_disc(sky):
+    split = split_env(sky)
+    _, omega, values = env_texels(sky)
+    _, _, res = env_texels(split.residual)
+    total = np.asarray(values, np.float64).T @ omega
+    parts = np.asarray(split.lights.intensities, np.float64).sum(0) + np.asarray(res, np.float64).T @ omega
+    np.testing.assert_allclose(parts, total, rtol=2e-6)  # float32 texel sums; measured 3e-7
+    assert np.all(np.asarray(res) >= 0.0) and np.all(np.asarray(split.lights.intensities) >= 0.0)
+    sun = pr.default_sky().lights[0]
+    d = np.asarray(split.lights.directions)
+    j = int(np.argmax(d @ sun.direction))
+    ang = np.degrees(np.arccos(np.clip(d[j] @ sun.direction, -1, 1)))
+    assert ang < 0.5  # measured 0.03 deg (texel 2.8 deg)
+    # The sun's power minus what stays under the threshold in its few texels.
+    p = np.asarray(split.lights.intensities)[j]
+    assert np.all(p <= sun.power * (1 + 1e-4)) and np.all(p >= 0.97 * sun.power)  # measured 0.9995
+    info = split.clusters.describe()
+    assert info["clusters_found"] >= 1 and not info["max_lights_reached"]
+    # The residual is bounded by the threshold (in luminance).
+    assert float(np.max(np.asarray(luminance(res)))) <= info["threshold"] * (1 + 1e-5)
+
+
+def test_split_is_differentiable_in_the_map(sky):
+    clusters = find_light_clusters(sky)
+    idx = int(np.asarray(clusters.texels)[0])
+
+    def f(img):
+        s = split_lights(type(sky)(img), clusters)
+        return jnp.sum(s.lights.intensities) + 0.5 * jnp.sum(s.residual.image ** 2) * 1e-6
+
+    g = jax.jit(jax.grad(f))(sky.image)
+    flat = np.asarray(g).reshape(-1, 3)
+    eps = 1.0
+    e = np.zeros(sky.image.size, np.float32)
+    e[idx * 3 + 1] = eps
+    e = e.reshape(sky.image.shape)
+    fd = (f(sky.image + e) - f(sky.image - e)) / (2 * eps)
+    np.testing.assert_allclose(flat[idx, 1], float(fd), rtol=2e-2)
+
+
+def test_disc_points_integrate_the_ggx_lobe():
+    """K stratified points over a 1-degree disc against 4096, and against the directional limit."""
+    rng = np.random.default_rng(0)
+    n = jnp.asarray(np.tile([0.0, 0.0, 1.0], (64, 1)), jnp.float32)
+    v = jnp.asarray(rng.normal(size=(64, 3)) * [0.3, 0.3, 0.1] + [0, 0, 1], jnp.float32)
+    v = v / jnp.linalg.norm(v, axis=-1, keepdims=True)
+    r_dir = 2.0 * v[:, 2:3] * n - v
+    lights = Lights(jnp.asarray(r_dir[:1]), jnp.ones((1, 3)), jnp.asarray([np.radians(1.0)], jnp.float32))
+    one = lambda c: jnp.ones(c.shape + (3,), c.dtype)
+    for rough in (0.1, 0.3, 0.6):
+        k = disc_point_count(np.radians(1.0), rough)
+        fine = np.asarray(shade_lights_ggx(lights, n, v, rough, one, 4096))
+        got = np.asarray(shade_lights_ggx(lights, n, v, rough, one, k))
+        err = np.abs(got - fine).max() / fine.max()
+        assert err < 0.02, (rough, k, err)  # measured 0.1-0.5 %
+    # A tiny disc is a directional light: one point at the centre.
+    small = Lights(lights.directions, lights.intensities, jnp.asarray([1e-5]))
+    d1 = np.asarray(shade_lights_ggx(small, n, v, 0.3, one, 1))
+    d64 = np.asarray(shade_lights_ggx(small, n, v, 0.3, one, 64))
+    np.testing.assert_allclose(d1, d64, rtol=1e-3)
+    u = cap_points(16)
+    assert np.all((u[:, 0] > 0) & (u[:, 0] < 1))
+
+
+def test_lights_below_the_horizon_reflect_nothing():
+    n = jnp.asarray([[0.0, 0.0, 1.0]])
+    v = jnp.asarray([[0.0, 0.0, 1.0]])
+    one = lambda c: jnp.ones(c.shape + (3,), c.dtype)
+    below = Lights(jnp.asarray([[0.0, 0.2, -0.98]]) / np.linalg.norm([0.0, 0.2, -0.98]), jnp.ones((1, 3)) * 1e5,
+                   jnp.asarray([0.01]))
+    assert float(jnp.max(shade_lights_ggx(below, n, v, 0.6, one, 16))) == 0.0
