@@ -547,3 +547,25 @@ def test_sigterm_removes_partial_files(sky, tmp_path):
     assert seen, ("the partial file was never seen", rc, err)
     assert rc == 128 + signal.SIGTERM and "interrupted" in err, (rc, err)
     assert leftovers(tmp_path, [sky]) == []
+
+
+def test_keyword_suggestions_are_given_as_the_commands_options():
+    """A library message that suggests a keyword (``use model='cube'``) is printed with the
+    option of the command that raised it, and a typed Suggestion the command has no option
+    for names the convert call that has one."""
+    from envmap_jax.cli._main import _message
+    from envmap_jax.errors import NonFiniteError, PhotoError, Suggestion
+
+    parser = build_parser()
+    msg = _message(PhotoError("ball 'chrome' has roughness 0.3: use model='cube'"), parser, "fit")
+    assert msg.endswith("use --model cube") and "--model" in _fit_options(parser), msg
+    err = NonFiniteError("x.exr holds 3 NaN/Inf value(s)", suggest=Suggestion("nonfinite", ("replace",)))
+    assert str(err) == "x.exr holds 3 NaN/Inf value(s); pass nonfinite='replace'"
+    assert _message(err, parser, "irradiance") == "x.exr holds 3 NaN/Inf value(s); pass --nonfinite replace"
+    msg = _message(err, parser, "fit")
+    assert "nonfinite" not in msg.split("`")[0] and "envmap-jax convert IN OUT --to latlong --nonfinite replace" in msg
+
+
+def _fit_options(parser):
+    sub = next(a for a in parser._actions if a.choices and "fit" in a.choices).choices["fit"]
+    return sub._option_string_actions

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import re
 import signal
 import sys
 import threading
@@ -95,6 +96,17 @@ def _message(e: BaseException, parser, command: str) -> str:
         else:
             conv = _convert_hint(sugg)
             text = f"{reason}; {conv}" if conv else reason
+    else:
+        # An untyped suggestion (``use model='cube'``) of a keyword this command has as
+        # an option is given as the option.
+        sp = _subparser(parser, command)
+        flags = {a.dest: a.option_strings[0] for a in (sp._actions if sp else []) if a.option_strings}
+
+        def as_flag(m):
+            flag = flags.get(_OPTION_FOR_KEYWORD.get(m.group(1), m.group(1)))
+            return f"{flag} {m.group(3)}" if flag else m.group(0)
+
+        text = re.sub(r"\b([a-z_]+)=(['\"]?)([\w.:,-]+)\2", as_flag, text)
     return text.splitlines()[0] if text else type(e).__name__
 
 
