@@ -13,12 +13,24 @@ frame) and return 9 RGB triples in the order L00, L1-1, L10, L11, L2-2, L2-1, L2
   with ``k = (0.282095, 0.488603 x3, 1.092548, 1.092548, 0.315392, 1.092548, 0.546274)``,
   so Filament's shader polynomial ``c0 + c1 y + c2 z + c3 x + c4 yx + c5 yz +
   c6 (3z^2 - 1) + c7 zx + c8 (x^2 - y^2)`` gives ``E(n) / pi`` (the diffuse radiance for
-  albedo 1). Matches cmgen run with ``--no-mirror`` (cmgen mirrors the input by default).
+  albedo 1). These match *default* cmgen (its horizontal mirroring on, as it ships) run
+  with ``--sh-window=no`` (cmgen windows the SH by default): cmgen mirrors the
+  environment when it loads it, which is how a right-handed +Y-up lat-long is seen from
+  inside the sphere; ``--no-mirror`` gives the mirror image of these coefficients.
 - glTF ``EXT_lights_image_based.irradianceCoefficients``: irradiance coefficients
   ``E_lm = A_l L_lm`` in the basis of the extension's reference implementation
   (Babylon.js ``SphericalHarmonics``), which carries the Condon-Shortley phase
   (``SH3ylmBasisConstants`` negative for L1-1, L11, L2-1, L21), so those four change
   sign; the loader divides by pi (``convertIrradianceToLambertianRadiance``).
+
+Orientation. The coefficients describe the map *as this library reads it* (DESIGN.md:
+the centre column looks along +Z). three.js reads the same equirectangular file rotated
+by 90 degrees about +Y (``equirectUv``: the centre column looks along +X), so a user who
+loads the ``.hdr`` in a three.js scene and wants its LightProbe to agree needs the SH of
+three.js's reading: pass ``convention="threejs"`` to :func:`irradiance_command` (the
+``irradiance --convention threejs`` command), which reads a lat-long map with the named
+convention of ``envmap_jax.maps.convert`` (as ``convert --convention`` does) before
+projecting. Cube maps have no such ambiguity and ignore it.
 """
 
 from __future__ import annotations
@@ -30,7 +42,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..maps import cubemap as _cube
+from ..maps.convert import latlong_from_convention
 from ..maps.cubemap import CubeMap
+from ..maps.latlong import LatLong
 from .irradiance import irradiance, irradiance_auto
 from .sh import clamped_cosine_sh, sh_project
 
@@ -110,8 +124,14 @@ def export_sh(coeffs) -> dict:
     }
 
 
-def irradiance_command(env, method: str = "auto", order: int | None = None, size: int = 32) -> tuple[CubeMap, dict]:
-    """The work of ``envmap-jax irradiance ENV OUT [--method] [--order] [--size] [--sh-json F]``.
+def irradiance_command(env, method: str = "auto", order: int | None = None, size: int = 32,
+                       convention: str | None = None) -> tuple[CubeMap, dict]:
+    """The work of ``envmap-jax irradiance ENV OUT [--method] [--order] [--size] [--sh-json F]
+    [--convention NAME]``.
+
+    ``convention``: read a ``LatLong`` as stored in that named convention (``"threejs"``,
+    ``"blender"``, ... of ``envmap_jax.maps.convert``; module doc, Orientation) before
+    anything is computed, so the map and the SH are those of that reading.
 
     ``env``: a CubeMap or LatLong. Returns the irradiance ``CubeMap`` of face ``size``
     (values ``E(n)``, not divided by pi) and a JSON-able dict: the method and its
@@ -120,9 +140,12 @@ def irradiance_command(env, method: str = "auto", order: int | None = None, size
     """
     if size < 1:
         raise ValueError(f"--size must be a positive face size, not {size}")
+    if convention is not None and isinstance(env, LatLong):
+        # env holds the file's image in our reading; take that image as stored in `convention`.
+        env = latlong_from_convention(env.image, convention)
     faces_dtype = jnp.float32
     normals = _cube.texel_directions(int(size), faces_dtype)
-    info: dict = {"method": method, "size": int(size)}
+    info: dict = {"method": method, "size": int(size), "convention": convention or "openexr"}
     if method == "auto":
         kw = {} if order is None else {"orders": (int(order),)}
         model = irradiance_auto(env, **kw)
