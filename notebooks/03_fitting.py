@@ -29,8 +29,11 @@
 # `Σ_p ρ((A x − y)_p / σ_p)` plus a smoothness prior `λ Σ_edges ((x_i − x_j)/s)²` on the
 # seam-aware 4-neighbour graph of the cube (which fills directions nobody saw by harmonic
 # interpolation). Clipped pixels only say `y_p ≤ (A x)_p` and enter as one-sided residuals
-# (censoring). `λ` follows the discrepancy principle (`χ² = N`), or generalised
-# cross-validation where the model cannot reach the noise level; the solve is matrix-free
+# (censoring). `λ` follows the discrepancy principle (`χ² = N`); where the model cannot reach
+# the noise level, its misfit is taken as model error, estimated from the least-smoothed fit
+# (`χ² = c N`, `c = χ²_min / (N − dof)`), and a weight left at the search's floor is a warning.
+# With `size="auto"` the face size is chosen coarse to fine by generalised cross-validation,
+# each level warm-starting the next (the report lists the levels). The solve is matrix-free
 # Gauss–Newton (optimistix + a CG that works in float32), and the uncertainty is the
 # Laplace approximation: the per-texel standard deviation `sqrt(diag H⁻¹)` of the
 # Gauss–Newton Hessian `H = AᵀWA + λ'DᵀD`.
@@ -313,8 +316,9 @@ if real is not None:
 # cannot hold the skyscrapers' edges that a 180-pixel ball resolves, and the sculpture is
 # neither a perfect sphere nor exactly chromium. Where `χ²` per datum stays well above 1
 # even at the smallest weight, the discrepancy principle cannot reach `χ² = N` and
-# `fit_probe` picks `λ` by generalised cross-validation instead, which needs no noise level
-# (the report says which rule it used). The recovered map's large-scale light (the bright sky, the dark
+# `fit_probe` aims at `χ² = c N` instead, with the overdispersion `c` estimated from the
+# least-smoothed fit (the report says which rule it used, and warns when the weight stays at
+# the search's floor). The recovered map's large-scale light (the bright sky, the dark
 # ground and buildings) is what a 16² map can carry; the uncertainty map is lowest where the
 # ball sees the scene head-on and grows toward −Z, behind the ball, where the coloured
 # blotches of the recovered map sit (directions seen only at the rim, at grazing angles).

@@ -12,7 +12,17 @@ Every solver sees the same Jacobi-scaled variables. Reported: compile time, time
 compilation to reach each relative error level (over observed texels), final error.
 Writes results/bench_fit.json and results/bench_fit.png.
 
-    python scripts/bench_fit.py [--photo 512] [--size 64] [--quick]
+What a user runs (``--cli``, or ``--cli-only``): whole ``envmap-jax fit`` calls, each in a
+fresh process, on a photo of a chrome ball under the analytic procedural sky (HDR EXR,
+perspective, outline given): the first call with an empty compile cache, the second
+with the cache it left, and one call per face size (``--size S``, cache warm) scored
+against the analytic sky rasterised at that face: time against the median relative
+radiance error over the texels the photo determines (a Pareto plot,
+results/bench_fit_cli.png; JSON results/bench_fit_cli.json), beside the default
+(``--size auto``) call's choice.
+
+    python scripts/bench_fit.py [--photo 512] [--size 64] [--quick] [--cli] [--cli-only]
+                                [--cli-photo 256] [--cli-sizes 8,16,32,64]
 """
 
 from __future__ import annotations
@@ -27,8 +37,10 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from envmap_jax.inverse import fit as F
-from envmap_jax.inverse.model import ProbeView, SphereCircle, ball_samples, parse_ball, render_samples
+from envmap_jax import inverse as F
+from envmap_jax.inverse import ProbeView, SphereCircle, ball_samples, parse_ball, render_samples
+from envmap_jax.inverse import problem as P
+from envmap_jax.inverse import solve as S
 from envmap_jax.maps.procedural import procedural_sky
 
 LEVELS = (1e-1, 1e-2, 1e-3, 1e-4)
@@ -54,32 +66,32 @@ def problem(w, s):
 
 def run_optx(prob, err, solver, linear, steps_list, lam=1e-6, cg_steps=100):
     """Time (after compilation) and error after k outer steps, for k in steps_list."""
-    cfg = F._Config(solver=solver, loss="l2", positivity=False, linear=linear, cg_steps=cg_steps)
+    cfg = P.SolveConfig(solver=solver, loss="l2", positivity=False, linear=linear, cg_steps=cg_steps)
     args = prob.args(lam)
-    z0 = F._z_from_x(jnp.full((6, prob.size, prob.size, 3), prob.map_scale), args, False)
+    z0 = P.z_from_x(jnp.full((6, prob.size, prob.size, 3), prob.map_scale), args, False)
     traj, compile_s = [], None
     for k in steps_list:
         c = cfg._replace(max_steps=k)
         t = time.perf_counter()
-        z, st = F._solve_jit(z0, args, c)
+        z, st = S._solve_jit(z0, args, c)
         jax.block_until_ready(z)
         tc = time.perf_counter() - t
         t = time.perf_counter()
-        z, st = F._solve_jit(z0, args, c)
+        z, st = S._solve_jit(z0, args, c)
         jax.block_until_ready(z)
         dt = time.perf_counter() - t
         compile_s = max(compile_s or 0.0, tc - dt)
-        traj.append((dt, err(F._map_from_z(z, args, c)), int(st.steps)))
+        traj.append((dt, err(P.map_from_z(z, args, c)), int(st.steps)))
         if int(st.steps) < k:
             break  # converged before k steps: more steps change nothing
     return traj, compile_s
 
 
 def run_first_order(prob, err, kind, iters, lr=None, lam=1e-6, every=10):
-    cfg = F._Config(loss="l2", positivity=False)
+    cfg = P.SolveConfig(loss="l2", positivity=False)
     args = prob.args(lam)
-    z0 = F._z_from_x(jnp.full((6, prob.size, prob.size, 3), prob.map_scale), args, False)
-    loss = lambda z: F._loss(z, args, cfg)  # noqa: E731
+    z0 = P.z_from_x(jnp.full((6, prob.size, prob.size, 3), prob.map_scale), args, False)
+    loss = lambda z: S._loss(z, args, cfg)  # noqa: E731
     traj = []
     if kind == "adam":
         import optax
@@ -104,7 +116,7 @@ def run_first_order(prob, err, kind, iters, lr=None, lam=1e-6, every=10):
             z, s = step(z, s)
             jax.block_until_ready(z)
             elapsed += time.perf_counter() - t
-            traj.append((elapsed, err(F._map_from_z(z, args, cfg)), (i + 1) * every))
+            traj.append((elapsed, err(P.map_from_z(z, args, cfg)), (i + 1) * every))
         return traj, compile_s
     # LBFGS through optimistix: rerun with growing max_steps
     compile_s = None
@@ -119,7 +131,7 @@ def run_first_order(prob, err, kind, iters, lr=None, lam=1e-6, every=10):
         jax.block_until_ready(z)
         dt = time.perf_counter() - t
         compile_s = max(compile_s or 0.0, tc - dt)
-        traj.append((dt, err(F._map_from_z(z, args, cfg)), k))
+        traj.append((dt, err(P.map_from_z(z, args, cfg)), k))
     return traj, compile_s
 
 
@@ -130,13 +142,129 @@ def time_to(traj, level):
     return None
 
 
+def _cli_photo(path: str, size: int, fov: float = 20.0):
+    """An HDR EXR photo of a chrome ball under the analytic sky, and its outline."""
+    from envmap_jax import io
+    from envmap_jax.maps.procedural import default_sky
+    from envmap_jax.testing import analytic_probe_photo
+
+    photo, view = analytic_probe_photo(default_sky(), size, fov, noise=0.003)
+    io.write_image(path, np.asarray(photo.linear), bit_depth=32)
+    return view.circle, float(np.median(np.asarray(photo.linear)))
+
+
+def _cli_call(args: list[str], env: dict) -> tuple[float, int, str]:
+    """Wall time of one ``envmap-jax`` call in a fresh process (interpreter start-up and
+    imports included), its exit status and stderr."""
+    import subprocess
+    import sys
+
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "envmap_jax.cli", *args], env=env, capture_output=True, text=True)
+    return time.perf_counter() - t0, r.returncode, r.stderr.strip()
+
+
+def _peak_rss_children_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
+
+
+def bench_cli(out_dir: str, photo_size: int, sizes: list[int], fov: float = 20.0) -> dict:
+    """Whole ``fit`` calls in fresh processes (module doc)."""
+    import tempfile
+
+    from envmap_jax import io
+    from envmap_jax.maps.procedural import default_sky
+
+    work = tempfile.mkdtemp(prefix="bench_fit_cli_")
+    photo_path = os.path.join(work, "ball.exr")
+    circle, _ = _cli_photo(photo_path, photo_size, fov)
+    env = dict(os.environ, XDG_CACHE_HOME=os.path.join(work, "cache"))
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    base = ["fit", photo_path, "--sphere", f"{circle.cx},{circle.cy},{circle.r}", "--fov", f"{fov:g}"]
+    calls = {}
+    for label in ("first call (empty compile cache)", "second call (compiled)"):
+        rep = os.path.join(work, "rep.json")
+        t, code, err = _cli_call(base + ["--out", os.path.join(work, "auto.exr"), "--report", rep], env)
+        with open(rep) as f:
+            report = json.load(f)
+        calls[label] = {"wall_s": t, "exit": code, "face_size": report["face"]["size"],
+                        "fit_total_s": report["time_s"]["total"], "solve_s": report["time_s"]["solve"],
+                        "prior_weight": report["prior_weight"], "face_levels": report["face"]["levels"],
+                        "stderr": err[-300:]}
+        print(f"  {label}: {t:.1f} s (fit {report['time_s']['total']:.1f} s, face {report['face']['size']})")
+    from envmap_jax.maps.procedural import procedural_sky
+
+    pareto = []
+    for s in sizes:
+        rep = os.path.join(work, f"rep{s}.exr.json")
+        outp = os.path.join(work, f"map{s}.exr")
+        _cli_call(base + ["--out", outp, "--size", str(s), "--report", rep], env)  # compile for this face
+        t, code, err = _cli_call(base + ["--out", outp, "--size", str(s), "--report", rep], env)
+        if code != 0:
+            pareto.append({"size": s, "error": err[-300:]})
+            continue
+        est = np.asarray(io.read_envmap(outp).faces, np.float64)
+        std = np.asarray(io.read_envmap(os.path.join(work, f"map{s}.uncertainty.exr")).faces, np.float64)
+        truth = np.asarray(procedural_sky(s, sky=default_sky(), supersample=8).faces, np.float64)
+        scale = float(np.exp(np.median(np.log(np.maximum(truth, 1e-12)) - np.log(np.maximum(est, 1e-12)))))
+        seen = std.mean(-1) < 0.1 * np.median(est)
+        bright = truth.max(-1) < np.percentile(truth, 99.5)  # the sun's texels: its power, not its radiance
+        m = seen[..., None] & bright[..., None]
+        rel = np.abs(scale * est - truth)[np.broadcast_to(m, est.shape)] / truth[np.broadcast_to(m, est.shape)]
+        with open(rep) as f:
+            report = json.load(f)
+        pareto.append({"size": s, "wall_s": t, "fit_total_s": report["time_s"]["total"],
+                       "median_relative_error": float(np.median(rel)), "observed_fraction": float(seen.mean())})
+        print(f"  face {s}: {t:.1f} s, median relative error {np.median(rel):.3%}")
+    out = {"photo": photo_size, "fov": fov, "calls": calls, "pareto": pareto, "peak_rss_children_mb": _peak_rss_children_mb(),
+           "targets": {"first_call_s": {"target": 10.0, "measured": calls["first call (empty compile cache)"]["wall_s"]},
+                       "second_call_s": {"target": 5.0, "measured": calls["second call (compiled)"]["wall_s"]}}}
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, "bench_fit_cli.json"), "w") as f:
+        json.dump(out, f, indent=1)
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        ok = [p for p in pareto if "wall_s" in p]
+        fig, ax = plt.subplots(figsize=(5.5, 4))
+        ax.plot([p["wall_s"] for p in ok], [p["median_relative_error"] for p in ok], "o-")
+        for p in ok:
+            ax.annotate(f"face {p['size']}", (p["wall_s"], p["median_relative_error"]))
+        auto = calls["second call (compiled)"]
+        ax.axvline(auto["wall_s"], color="grey", ls=":", label=f"--size auto (face {auto['face_size']})")
+        ax.set_xlabel("whole fit call, compiled (s)")
+        ax.set_ylabel("median relative radiance error")
+        ax.set_yscale("log")
+        ax.set_title(f"{photo_size}^2 photo: time vs error over face sizes")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(os.path.join(out_dir, "bench_fit_cli.png"), dpi=110)
+    except Exception as exc:  # the plot is a convenience
+        print("plot skipped:", exc)
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--photo", type=int, default=512)
     ap.add_argument("--size", type=int, default=64)
     ap.add_argument("--quick", action="store_true", help="fewer Adam iterations / solvers")
     ap.add_argument("--out", default="results", help="folder for bench_fit.json / .png")
+    ap.add_argument("--cli", action="store_true", help="also time whole `envmap-jax fit` calls (fresh processes)")
+    ap.add_argument("--cli-only", action="store_true", help="only the whole-call timings")
+    ap.add_argument("--cli-photo", type=int, default=256)
+    ap.add_argument("--cli-sizes", default="8,16,32,64")
     a = ap.parse_args()
+    if a.cli or a.cli_only:
+        print(f"whole fit calls, {a.cli_photo}^2 photo:")
+        bench_cli(a.out, a.cli_photo, [int(v) for v in a.cli_sizes.split(",")])
+        if a.cli_only:
+            return
     results = {"device": str(jax.devices()[0]), "cores": os.cpu_count(), "problems": []}
 
     rows = []

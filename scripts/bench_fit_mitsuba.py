@@ -61,7 +61,7 @@ def run_case(truth, kind: str, photo_size: int, render_size: int, spp: int, loss
 
     from envmap_jax.errors import SphereNotFoundError
     from envmap_jax.inverse import choose_cube_size, fit_probe, photo_from_array
-    from envmap_jax.inverse import evaluate as E
+    from envmap_jax import testing as E
     from envmap_jax.render.camera import look_at
 
     ball = "mirror" if kind.startswith("mirror") else "chrome"
@@ -86,7 +86,8 @@ def run_case(truth, kind: str, photo_size: int, render_size: int, spp: int, loss
         shown = None
     t1 = time.perf_counter()
     try:
-        fit = fit_probe(photo, size=face, sphere=sphere, fov=FOV, ball=ball, model_error=rel, loss=loss)
+        fit = fit_probe(photo, size=face if FIXED_FACE else "auto", sphere=sphere, fov=FOV, ball=ball, model_error=rel,
+                        loss=loss)
     except SphereNotFoundError as exc:
         row["error"] = f"SphereNotFoundError: {exc}"
         return row, None
@@ -168,7 +169,7 @@ def main(argv=None):
     ap.add_argument("--kinds", default="chrome-hdr,chrome-ldr", help="of chrome-hdr, mirror-hdr, chrome-ldr")
     ap.add_argument("--loss", default="auto", help="fit_probe loss (auto = l2 for one view; huber treats a sun as an outlier)")
     args = ap.parse_args(argv)
-    from envmap_jax.inverse import evaluate as E
+    from envmap_jax import testing as E
 
     try:
         variant = E.mitsuba_variant()

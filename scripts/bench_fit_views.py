@@ -5,7 +5,7 @@ For each Poly Haven map (area-averaged to a ``size / 2`` x ``size`` lat-long fir
      tracer, perspective camera on +Z, vertical fov 20 deg, outline 85 % of the
      half-height, box filter, multijitter 64 spp):
        photo 0   the map as it is (camera frame = world frame = the truth's frame;
-                 :func:`envmap_jax.inverse.evaluate.mitsuba_probe_photo`);
+                 :func:`envmap_jax.testing.mitsuba_probe_photo`);
        photo 1   the map turned in the world by ``Q`` = yaw 90 deg @ pitch 7 @ roll -5
                  (Mitsuba's own ``rotate`` transforms; ``Q`` read back from Mitsuba's
                  matrix), times an exposure scale ``--exposure1`` (default 0.6). The
@@ -80,7 +80,7 @@ def render_turned_photo(truth, size: int, turn_deg=TURN_DEG, spp: int = SPP, see
     (Mitsuba's envmap ``to_world``), the same scene as ``mitsuba_probe_photo`` otherwise,
     and ``Q`` (3, 3) read back from Mitsuba's matrix: the photo's camera-to-map rotation
     is ``Q^T`` (the ball shows ``L_world(d) = L(Q^T d)``)."""
-    from envmap_jax.inverse import evaluate as E
+    from envmap_jax import testing as E
 
     variant = E.mitsuba_variant()
     import mitsuba as mi
@@ -125,9 +125,9 @@ def _fit_summary(fit) -> dict:
 
 def run_method(method, photos, circle, rotation1, face, truth, camera, render_width, oracle_cache):
     """Fit one method and evaluate it; returns (row, images) or (row with "error", None)."""
-    from envmap_jax.inverse import evaluate as E
+    from envmap_jax import testing as E
     from envmap_jax.inverse import fit_probe
-    from envmap_jax.inverse.multiview import rotation_angle_deg
+    from envmap_jax.inverse import rotation_angle_deg
 
     common = {"fov": FOV, "size": face, "ball": "chrome", "model_error": MODEL_ERROR}
     row = {"method": method}
@@ -241,7 +241,7 @@ def main(argv=None):
     ap.add_argument("--out", default=str(ROOT / "notebooks" / "results"))
     ap.add_argument("--tag", default="", help="suffix of the output names (e.g. _quick)")
     args = ap.parse_args(argv)
-    from envmap_jax.inverse import evaluate as E
+    from envmap_jax import testing as E
     from envmap_jax.render.camera import look_at
 
     try:

@@ -255,3 +255,72 @@ def test_fit_probe_rough_ball_chooses_face_and_working_size():
     assert fitted.report["model"]["working_downsample"] >= 2
     with pytest.raises(Exception, match="roughness"):
         F.fit_probe(photo, sphere=tuple(circle), fov=fov, roughness=1.5)
+
+
+# --------------------------------------------------------------------------------------
+# The command line's --rotate (world frame) and --exposures (brackets without EXIF)
+
+
+def _sky_and_ground(world_dirs):
+    """A bright sky (y > 0, brighter toward +X) over a dark ground (0.1), linear radiance."""
+    d = np.asarray(world_dirs, np.float64)
+    sky = (1.0 + 0.3 * d[..., 0])[..., None] * np.array([0.8, 0.9, 1.0])
+    return np.where(d[..., 1:2] > 0, sky, 0.1)
+
+
+@pytest.mark.slow
+def test_cli_rotate_puts_the_sky_up_and_exposures_merge_brackets(tmp_path):
+    """A camera looking straight up (``--rotate 0,90,0``: pitch +90 turns its view
+    direction -Z to world +Y, docs/conventions.md) photographs a mirror ball (orthographic)
+    under a bright sky over a dark ground, the radiance evaluated analytically at 4 x 4
+    sub-pixel mirror directions. Two 8-bit PNG brackets with no EXIF, their exposure times
+    given by ``--exposures``. The fitted map, written in the world frame, must hold the sky
+    at +Y: in the camera frame the sky lies at -Z (behind the ball, toward the rim), and
+    the opposite pitch would put it at -Y."""
+    from envmap_jax import io
+    from envmap_jax.cli import main
+    from envmap_jax.maps.sphere import rotation_matrix
+
+    w, circle = 64, SphereCircle(32.0, 32.0, 28.0)
+    view = ProbeView(w, w, circle)
+    r = np.asarray(rotation_matrix(0.0, 90.0, 0.0), np.float64)
+    k = 4
+    o = (np.arange(k) + 0.5) / k
+    ox, oy = np.meshgrid(o, o)
+    jj, ii = np.meshgrid(np.arange(w), np.arange(w))
+    from envmap_jax.inverse import sample_geometry
+
+    geo = sample_geometry(view, jj[..., None] + ox.ravel(), ii[..., None] + oy.ravel())
+    world = np.asarray(geo.dirs, np.float64) @ r.T  # camera-to-world
+    rad = np.where(np.asarray(geo.hit)[..., None], _sky_and_ground(world), 0.05).mean(axis=2)
+    times = (1.0 / 64.0, 1.0 / 16.0)
+    paths = []
+    for i, t in enumerate(times):
+        p = tmp_path / f"up{i}.png"
+        io.write_image(p, (rad * t * 40.0).astype(np.float32))  # sRGB, clipped at 1, 8 bits
+        paths.append(str(p))
+    out = tmp_path / "world.exr"
+    code = main(["fit", *paths, "--out", str(out), "--sphere", "32,32,28", "--orthographic", "--ball", "mirror",
+                 "--size", "8", "--exposures", ",".join(f"{t:g}" for t in times), "--rotate", "0,90,0",
+                 "--report", str(tmp_path / "rep.json")])
+    assert code == 0
+    env = io.read_envmap(out)
+    faces = np.asarray(env.faces, np.float64).mean(axis=-1)
+    dirs = np.asarray(texel_directions(env.size), np.float64)
+    y = dirs[..., 1]
+    sky = faces[(y > 0.15) & (y < 0.6)].mean()  # the sky the ball shows (between its rim and its equator)
+    ground = faces[y < -0.3].mean()
+    print("sky / ground", sky / ground)
+    assert sky > 5.0 * ground  # measured SKY_RATIO (true about 10)
+    # With the bracket times given, the merged photo is HDR: the ground-to-sky ratio holds
+    # across the two exposures' clip levels.
+    import json
+
+    rep = json.loads((tmp_path / "rep.json").read_text())
+    assert rep["merged_brackets"] and rep["rotate"]["yaw_pitch_roll_deg"] == [0.0, 90.0, 0.0]
+    assert "world" in rep["model"]["frame"]
+    # Bad input, before any work: one time per photo.
+    assert main(["fit", *paths, "--out", str(tmp_path / "x.exr"), "--exposures", "0.1"]) == 2
+    assert main(["fit", *paths, "--out", str(tmp_path / "x.exr"), "--exposures", "0.1,-1"]) == 2
+    assert main(["fit", *paths, "--out", str(tmp_path / "x.exr"), "--rotate", "0,nan,0"]) == 2
+    assert not (tmp_path / "x.exr").exists()

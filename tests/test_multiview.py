@@ -96,8 +96,11 @@ def _cone(size, axis, deg):
 
 
 def _median_rel(est, truth, mask):
+    """Median of |est - truth| / truth over ``mask``; where both are exactly 0 (a texel
+    the positivity floor sends to 0 in float32 in both maps) the difference is 0."""
     e, t = np.asarray(est, np.float64)[mask], np.asarray(truth, np.float64)[mask]
-    return float(np.median(np.abs(e - t) / t))
+    d = np.abs(e - t)
+    return float(np.median(np.where(d == 0, 0.0, d / np.where(t > 0, t, np.nan))))
 
 
 # --------------------------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""``envmap-jax fit``: the flags, their checks, and the call into ``fit_probe``."""
+"""``envmap-jax fit``: the flags, their checks, the :class:`~envmap_jax.inverse.FitConfig`
+they describe, and the call into ``fit_probe``."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import json
 import math
 import os
 
-from ._common import OutputGroup, UsageError, check_memory, estimate_fit_bytes, finite_float, floats
+from ._common import OutputGroup, UsageError, check_memory, estimate_fit_bytes, finite_float, finite_floats, floats
 
 
 def _fit_side_paths(out: str, views: int = 1) -> tuple[str, list[str]]:
@@ -54,11 +55,80 @@ def _read_rotations(path: str, n: int) -> list:
     return out
 
 
+def enable_compile_cache() -> str | None:
+    """Keep XLA's compiled programs between runs in the user's cache folder,
+    ``$XDG_CACHE_HOME/envmap_jax/xla`` (default ``~/.cache/envmap_jax/xla``), so a second
+    ``fit`` of a photo of the same size skips compilation. ``ENVMAP_JAX_COMPILE_CACHE=0``
+    switches it off; a ``JAX_COMPILATION_CACHE_DIR`` already set wins. Returns the folder
+    (None: off, or not creatable)."""
+    import jax
+
+    if os.environ.get("ENVMAP_JAX_COMPILE_CACHE", "1").strip().lower() in ("0", "off", "no", "false"):
+        return None
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return os.environ["JAX_COMPILATION_CACHE_DIR"]
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    path = os.path.join(root, "envmap_jax", "xla")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    return path
+
+
+def _positive_floats(text: str, what: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"{what} must be comma-separated numbers, got {text!r}") from None
+    if not vals or not all(math.isfinite(v) and v > 0 for v in vals):
+        raise UsageError(f"{what} must be positive finite numbers, got {text!r}")
+    return vals
+
+
+def fit_config_from_args(args):
+    """The :class:`~envmap_jax.inverse.FitConfig` the flags describe (UsageError for a
+    value that cannot be one)."""
+    from ..inverse import FitConfig
+
+    if args.size == "auto":
+        size = "auto"
+    else:
+        try:
+            size = int(args.size)
+        except ValueError:
+            raise UsageError(f"--size must be a positive integer or 'auto', got {args.size!r}") from None
+        if size < 1:
+            raise UsageError(f"--size must be a positive integer or 'auto', got {args.size!r}")
+        check_memory(f"fit at --size {size}", estimate_fit_bytes(size))
+    prior_weight = args.prior_weight
+    if prior_weight not in ("auto", "discrepancy", "gcv", "misfit"):
+        prior_weight = floats(prior_weight, 1, "--prior-weight")[0]
+        if not (prior_weight >= 0 and math.isfinite(prior_weight)):
+            raise UsageError(f"--prior-weight must be auto, discrepancy, gcv, misfit or a number >= 0; got {args.prior_weight!r}")
+    if not (args.model_error >= 0 and math.isfinite(args.model_error)):
+        raise UsageError(f"--model-error must be a number >= 0; got {args.model_error}")
+    roughness = None
+    if args.roughness is not None:
+        roughness = "fit" if args.roughness == "fit" else floats(args.roughness, 1, "--roughness")[0]
+        if roughness != "fit" and not (0.0 <= roughness <= 1.0):
+            raise UsageError(f"--roughness must be a number in [0, 1] or 'fit'; got {args.roughness!r}")
+    sh_order = _auto_or_int(args.sh_order, "--sh-order", 0, 8)
+    lights = _auto_or_int(args.lights, "--lights", 0, 8)
+    if args.model != "sh" and (args.sh_order != "auto" or args.lights != "auto"):
+        raise UsageError("--sh-order and --lights apply to --model sh")
+    try:
+        return FitConfig(ball=args.ball, roughness=roughness, model=args.model, sh_order=sh_order, num_lights=lights,
+                         size=size, orthographic=True if args.orthographic else None, model_error=args.model_error,
+                         loss=args.loss, prior_weight=prior_weight, progress=args.progress)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
 def cmd_fit(args) -> int:
     import numpy as np
-
-    from ..inverse import fit_probe
-    from ..io import write_envmap, write_image
 
     n_views = len(args.photos) if args.views else 1
     std_path, resid_paths = _fit_side_paths(args.out, n_views)
@@ -77,43 +147,46 @@ def cmd_fit(args) -> int:
         sphere = [tuple(floats(p, 3, "--sphere")) for p in parts]
     else:
         sphere = floats(args.sphere, 3, "--sphere")
-    if args.size == "auto":
-        size = "auto"
-    else:
-        try:
-            size = int(args.size)
-        except ValueError:
-            raise UsageError(f"--size must be a positive integer or 'auto', got {args.size!r}") from None
-        if size < 1:
-            raise UsageError(f"--size must be a positive integer or 'auto', got {args.size!r}")
-        check_memory(f"fit at --size {size}", estimate_fit_bytes(size))
-    photos = args.photos[0] if len(args.photos) == 1 else list(args.photos)
-    prior_weight = args.prior_weight
-    if prior_weight not in ("auto", "discrepancy", "gcv", "misfit"):
-        prior_weight = floats(prior_weight, 1, "--prior-weight")[0]
-        if not (prior_weight >= 0 and math.isfinite(prior_weight)):
-            raise UsageError(f"--prior-weight must be auto, discrepancy, gcv, misfit or a number >= 0; got {args.prior_weight!r}")
-    if not (args.model_error >= 0 and math.isfinite(args.model_error)):
-        raise UsageError(f"--model-error must be a number >= 0; got {args.model_error}")
-    roughness = None
-    if args.roughness is not None:
-        roughness = "fit" if args.roughness == "fit" else floats(args.roughness, 1, "--roughness")[0]
-        if roughness != "fit" and not (0.0 <= roughness <= 1.0):
-            raise UsageError(f"--roughness must be a number in [0, 1] or 'fit'; got {args.roughness!r}")
-    sh_order = _auto_or_int(args.sh_order, "--sh-order", 0, 8)
-    lights = _auto_or_int(args.lights, "--lights", 0, 8)
-    if args.model != "sh" and (args.sh_order != "auto" or args.lights != "auto"):
-        raise UsageError("--sh-order and --lights apply to --model sh")
+    exposure_times = None
+    if args.exposures is not None:
+        if args.views:
+            raise UsageError("--exposures gives the exposure times of brackets of one view; --views estimates each "
+                             "view's exposure")
+        exposure_times = _positive_floats(args.exposures, "--exposures")
+        if len(exposure_times) != len(args.photos):
+            raise UsageError(f"--exposures needs one time (seconds) per photo: {len(exposure_times)} for "
+                             f"{len(args.photos)} photos")
+    rotate = None
+    if args.rotate is not None:
+        rotate = finite_floats(args.rotate, 3, "--rotate")
+    config = fit_config_from_args(args)
     rotations = _read_rotations(args.rotations, n_views) if args.rotations else None
-    result = fit_probe(photos, size=size, sphere=sphere, fov=args.fov, orthographic=args.orthographic or None,
-                       ball=args.ball, model_error=args.model_error, progress=args.progress, loss=args.loss,
-                       prior_weight=prior_weight, roughness=roughness, model=args.model, sh_order=sh_order,
-                       num_lights=lights, views=args.views, rotations=rotations)
+    photos = args.photos[0] if len(args.photos) == 1 else list(args.photos)
+    enable_compile_cache()
+
+    from ..inverse import fit_probe
+    from ..io import write_envmap, write_image
+    from ..maps.convert import rotate_env
+    from ..maps.sphere import rotation_matrix
+
+    result = fit_probe(photos, config, sphere=sphere, fov=args.fov, exposure_times=exposure_times, views=args.views,
+                       rotations=rotations)
+    env, std = result.map, result.uncertainty
+    report = result.report.to_dict()
+    if rotate is not None:
+        # The camera's orientation in the world (camera-to-world, docs/conventions.md):
+        # the map rotated by it, L_world(w) = L_camera(R^T w).
+        r = np.asarray(rotation_matrix(*rotate), np.float64)
+        env = rotate_env(env, r)
+        std = None if std is None else rotate_env(std, r)
+        report["model"]["frame"] = (f"world: the camera frame rotated by --rotate {','.join(f'{v:g}' for v in rotate)} "
+                                    "(yaw, pitch, roll in degrees; camera-to-world)")
+        report["rotate"] = {"yaw_pitch_roll_deg": list(rotate), "matrix": r.tolist()}
     with group:
-        write_envmap(group.temp(args.out), result.map, protect=args.photos)
+        write_envmap(group.temp(args.out), env, protect=args.photos)
         written = {"map": args.out}
-        if result.uncertainty is not None:
-            write_envmap(group.temp(std_path), result.uncertainty, protect=args.photos)
+        if std is not None:
+            write_envmap(group.temp(std_path), std, protect=args.photos)
             written["uncertainty"] = std_path
         else:
             group.drop(std_path)
@@ -121,13 +194,13 @@ def cmd_fit(args) -> int:
         for path, img in zip(resid_paths, residuals):
             write_image(group.temp(path), np.nan_to_num(np.asarray(img), nan=0.0), protect=args.photos)
         written["residual"] = resid_paths if args.views else resid_paths[0]
-        report = dict(result.report, outputs=written)
+        report["outputs"] = written
         if args.report:
             group.write_text(args.report, json.dumps(report, indent=2, default=str))
         group.commit()
     sph = report.get("sphere", {})
-    extra = "" if result.uncertainty is not None else f" (no uncertainty map: {report['uncertainty']['method']})"
-    print(f"wrote {args.out} (face {result.map.size}), "
+    extra = "" if std is not None else f" (no uncertainty map: {report['uncertainty']['method']})"
+    print(f"wrote {args.out} (face {env.size}), "
           + ", ".join(p for p in [written.get("uncertainty")] + resid_paths if p) + extra
           + (f"; sphere {sph}" if sph else ""))
     return 0
@@ -155,12 +228,17 @@ def add_fit_parser(sub) -> None:
                    help="the PHOTOs are separate views of the ball (rotations and exposures estimated), not brackets")
     s.add_argument("--rotations", default=None, metavar="F.json",
                    help="with --views: JSON list, per view a 3x3 camera-to-map rotation or null (estimated)")
+    s.add_argument("--exposures", default=None, metavar="T1,T2,...",
+                   help="exposure times in seconds of bracketed PHOTOs that carry no EXIF (one per photo)")
+    s.add_argument("--rotate", default=None, metavar="YAW,PITCH,ROLL",
+                   help="put the map in the world frame: the camera's orientation in degrees (R_y R_x R_z, "
+                        "camera-to-world; a camera looking straight up is 0,90,0; docs/conventions.md)")
     s.add_argument("--report", default=None, metavar="F", help="JSON report of the fit")
     s.add_argument("--model-error", type=finite_float, default=0.02,
                    help="model error relative to the local maximum, added to the noise (default 0.02)")
     s.add_argument("--loss", default="auto", choices=["auto", "l2", "huber", "cauchy"],
                    help="data loss (auto: l2; a robust loss drops a sun's energy, and several views' photographers are masked)")
     s.add_argument("--prior-weight", default="auto", metavar="W",
-                   help="smoothness weight: auto (discrepancy principle; the smallest weight where it cannot be met), discrepancy, gcv, misfit, or a number")
+                   help="smoothness weight: auto (discrepancy principle, with the model error estimated from the fit where chi2 = N is out of reach), discrepancy, gcv, misfit, or a number")
     s.add_argument("--progress", action="store_true", help="print the solver's progress")
     s.set_defaults(func=cmd_fit)

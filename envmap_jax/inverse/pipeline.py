@@ -6,8 +6,8 @@ texel model, the face size from the data) -> the data (values, noise, censoring)
 (the prior weight chosen) -> uncertainty -> report (:class:`~.report.FitReport`). Several
 views go through :func:`~.multiview.fit_views` between the same first and last stages.
 
-Face size (:func:`choose_face`). Coarse to fine over ``FitConfig.face_sizes`` up to the
-largest face the data allow (at least ``min_pixels_per_texel`` ball pixels per texel, and
+Face size (:func:`choose_face`). Coarse to fine over the last three of
+``FitConfig.face_sizes`` up to the largest face the data allow (at least ``min_pixels_per_texel`` ball pixels per texel, and
 for a rough ball at most what its lobe passes, :func:`~.resolution.glossy_face_size`):
 each level's least-smoothed map warm-starts the next, and its misfit is scored by
 generalised cross-validation against one noise model (the finest level's),
@@ -24,8 +24,8 @@ report.
 from __future__ import annotations
 
 import math
-import sys
 import time
+import warnings
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -237,6 +237,7 @@ def face_cap(ball: Ball, num_pixels: int, config: FitConfig) -> tuple[int, str]:
 # The coarse-to-fine search stops at the first level that lowers GCV by less than this
 # fraction (a finer face costs a compilation and a larger solve).
 _FACE_MIN_GAIN = 0.1
+_FACE_LEVELS = 3
 
 
 def _upsample(faces: np.ndarray, size: int) -> np.ndarray:
@@ -276,6 +277,8 @@ def choose_face(work: Photo, view: ProbeView, ball: Ball, config: FitConfig, mar
         size = sizes[-1]
         smp, data, prob = _level(work, view, ball, config, margin, interpolation, size)
         return FaceSearch(FaceChoice(size, f"the largest face with {cap_rule}", cap), prob, smp, data, None)
+    # At most _FACE_LEVELS levels, ending at the cap: each costs a compilation and a solve.
+    sizes = sizes[-_FACE_LEVELS:]
     # One noise model for every level (the finest's window), so their misfits compare.
     smp_ref = ball_samples(view, ball.with_roughness(0.0), spp=config.spp, margin=margin)
     ref = probe_data(work, smp_ref, model_error=config.model_error, window=texel_window(view.circle.r, sizes[-1]))
@@ -339,16 +342,20 @@ def _ball_record(ball: Ball, source: dict) -> dict:
             "tint": [float(t) for t in np.asarray(ball.tint)], "roughness_source": source}
 
 
-def _warn(warnings: list, text: str) -> None:
-    warnings.append(text)
-    print(f"envmap_jax fit: warning: {text}", file=sys.stderr)
+class FitWarning(UserWarning):
+    """A choice the data could not make (the command line prints it as one line)."""
 
 
-def _prior_weight_choice(value, rule, curve, config: FitConfig, warnings: list) -> PriorWeightChoice:
+def _warn(found: list, text: str) -> None:
+    found.append(text)
+    warnings.warn(text, FitWarning, stacklevel=3)
+
+
+def _prior_weight_choice(value, rule, curve, config: FitConfig, found: list) -> PriorWeightChoice:
     at_floor = value is not None and not isinstance(config.prior_weight, (int, float)) and \
         value <= 1.001 * float(config.prior_range[0])
     if at_floor:
-        _warn(warnings, f"the prior weight sits at the search's lower bound ({value:.3g}): the data do not fix it "
+        _warn(found, f"the prior weight sits at the search's lower bound ({value:.3g}): the data do not fix it "
                         f"({rule}); the map may hold noise")
     return PriorWeightChoice(value, rule, at_floor, curve)
 
@@ -382,11 +389,11 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
     """
     cfg = config.replace(**overrides) if overrides else config
     t_start = time.perf_counter()
-    warnings: list[str] = []
+    found: list[str] = []
     loaded = load_photos(photos, cfg)
     ball = parse_ball(cfg.ball)
     if views:
-        return _fit_several_views(loaded, ball, cfg, sphere, fov, rotations, exposures, t_start, warnings)
+        return _fit_several_views(loaded, ball, cfg, sphere, fov, rotations, exposures, t_start, found)
     if rotations is not None or exposures is not None:
         raise ValueError("rotations and exposures describe separate views: pass views=True (brackets share one view)")
     photo = one_view(loaded, exposure_times)
@@ -443,7 +450,7 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
         if cfg.uncertainty:
             std, method = posterior_std(fit.problem, fit.cube, fit.prior_weight, loss=loss, delta=cfg.delta)
         model_val = np.asarray(apply_operator(search.problem.op, fit.cube.faces))
-        pw = _prior_weight_choice(fit.prior_weight, fit.rule, fit.gcv, cfg, warnings)
+        pw = _prior_weight_choice(fit.prior_weight, fit.rule, fit.gcv, cfg, found)
         solve = SolveSummary(int(fit.steps), int(fit.solves), bool(fit.converged), tuple(fit.history))
         prior = cfg.prior
         details["model"]["samples_per_pixel"] = int(samples.dirs.shape[1])
@@ -467,7 +474,7 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
         uncertainty=method, frame="camera" if rotation is None else "the given rotation's map frame",
         time_s={"prepare": t_prep - t_start, "solve": t_fit - t_prep, "uncertainty": t_unc - t_fit,
                 "total": time.perf_counter() - t_start},
-        warnings=tuple(warnings), details=details)
+        warnings=tuple(found), details=details)
     return FitResult(cube, std, resid.reshape(loc.work.height, loc.work.width, 3), report)
 
 
@@ -488,7 +495,7 @@ def _per_view(value, n: int, what: str, scalar_len: int | None = None) -> list:
 
 
 def _fit_several_views(loaded, ball, cfg: FitConfig, sphere, fov, rotations, exposures, t_start,
-                       warnings: list) -> FitResult:
+                       found: list) -> FitResult:
     """:func:`fit_probe` with ``views=True``: each photo located on its own, then
     :func:`~.multiview.fit_views`; the residual is a list of per-view images."""
     n = len(loaded)
@@ -538,7 +545,7 @@ def _fit_several_views(loaded, ball, cfg: FitConfig, sphere, fov, rotations, exp
         resid_imgs.append(img.reshape(lc.work.height, lc.work.width, 3))
         parts.append((m, lin, np.asarray(d.sigma), np.asarray(d.censored)))
     joint = mv.report["joint"]
-    pw = _prior_weight_choice(joint["prior_weight"], joint.get("rule"), None, cfg, warnings)
+    pw = _prior_weight_choice(joint["prior_weight"], joint.get("rule"), None, cfg, found)
     details = {
         "model": {"ball_pixels": counts, "interpolation_rule": interp_rule + " (the joint map)"},
         "per_view_input": [lc.sphere for lc in locs], "views_fit": mv.report,
@@ -555,6 +562,6 @@ def _fit_several_views(loaded, ball, cfg: FitConfig, sphere, fov, rotations, exp
         solve=SolveSummary(int(joint["iterations"]), int(joint["solves"]), bool(joint["converged"])),
         residual=ResidualSummary.of(*(np.concatenate(a) for a in zip(*parts))), noise={"model_error": cfg.model_error},
         uncertainty="posterior std of the joint solve" if cfg.uncertainty else None, frame="view 0's camera frame",
-        time_s={"solve": t_fit - t_start, "total": time.perf_counter() - t_start}, warnings=tuple(warnings),
+        time_s={"solve": t_fit - t_start, "total": time.perf_counter() - t_start}, warnings=tuple(found),
         details=details)
     return FitResult(mv.map, mv.uncertainty, resid_imgs, report)

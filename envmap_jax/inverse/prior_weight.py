@@ -175,9 +175,10 @@ def discrepancy_search(run, x_init, lam_range, max_solves, *, target_factor: flo
     ``run(lam, x_start) -> (x, record)`` solves at one weight. ``chi^2`` grows
     monotonically with ``lam``; a secant search on ``log chi^2`` against ``log lam``
     (slope clamped to [0.05, 2]), each solve warm-started from the last, stopping within
-    20 % of the target, at a bound of ``lam_range`` or after ``max_solves`` solves.
-    ``known``: ``(lam, x, record)`` of a solve already made (the secant's first point;
-    when it already lies above the target's 20 % band from below, no solve is made).
+    20 % of the target (or half the gap between ``known``'s misfit and the target, when
+    narrower), at a bound of ``lam_range`` or after ``max_solves`` solves. ``known``:
+    ``(lam, x, record)`` of a solve already made (the secant's first point; when its misfit
+    already reaches the target, no solve is made).
     Returns ``(x, record)`` of the solve closest to the target.
     """
     lo, hi = math.log(lam_range[0]), math.log(lam_range[1])
@@ -189,12 +190,17 @@ def discrepancy_search(run, x_init, lam_range, max_solves, *, target_factor: flo
     def miss(r):
         return abs(math.log(max(r["chi2"], 1e-30)) - target_of(r)) if r["finite"] else math.inf
 
+    tol = math.log(1.2)
     if known is not None:
         lam_k, x_k, rec_k = known
         pts.append((math.log(lam_k), math.log(max(rec_k["chi2"], 1e-30))))
         best = (x_k, rec_k)
-        if rec_k["finite"] and pts[0][1] - target_of(rec_k) > -math.log(1.2):
+        gap = target_of(rec_k) - pts[0][1]
+        if rec_k["finite"] and gap <= 0:
             return best  # the smallest weight already misfits at least the target: no search
+        # A target just above the smallest weight's misfit (a model error estimated from it)
+        # needs a band narrower than the gap, or the search would stop where it starts.
+        tol = min(tol, 0.5 * gap)
     log_lam = min(max(math.log(1e-2), lo), hi)
     x_cur, rec = run(math.exp(log_lam), x_init if best is None else best[0])
     pts.append((log_lam, math.log(max(rec["chi2"], 1e-30))))
@@ -203,7 +209,7 @@ def discrepancy_search(run, x_init, lam_range, max_solves, *, target_factor: flo
     target = target_of(rec)
     for _ in range(max_solves - 1):
         err = pts[-1][1] - target
-        if not rec["finite"] or abs(err) < math.log(1.2):
+        if not rec["finite"] or abs(err) < tol:
             break
         if len(pts) == 1:
             new = log_lam - 1.5 * err

@@ -130,11 +130,13 @@ def fit_map(
     the map's radiance scale and the data in units of the noise), ``"discrepancy"``: the
     discrepancy principle ``chi^2 = N`` searched over ``lam_range`` (at most
     ``max_solves`` warm-started solves), ``"gcv"``: generalised cross-validation on the
-    problem linearised at a first fit (:mod:`.prior_weight`), or ``"auto"``: the
-    discrepancy principle, and where it cannot be met (``chi^2 / N > 1.5`` at the
-    smallest weight: model misfit, which the noise level does not describe) the smallest
-    weight, or ``"misfit"``: the largest weight whose ``chi^2`` stays within one standard
-    deviation of the best fit's
+    problem linearised at a first fit (:mod:`.prior_weight`), ``"auto"``: the
+    discrepancy principle, and where the smallest weight already misfits (``chi^2 > N``:
+    model error the noise level does not describe) the discrepancy principle on the noise
+    rescaled by the overdispersion ``c = chi^2_min / (N - dof)`` estimated from that fit
+    (``dof``: the texel channels the pixels see), i.e. ``chi^2 = c N``; or ``"misfit"``:
+    the largest weight whose ``chi^2`` stays within one standard deviation of the best
+    fit's
     (:func:`~.prior_weight.misfit_prior_weight`). The rule used is
     in ``MapFit.rule``, the curve it was read from in ``MapFit.gcv``. ``solver``: ``"gn"`` (Gauss-Newton) or
     ``"lm"`` (Levenberg-Marquardt), both matrix-free (``linear="relcg"``:
@@ -202,8 +204,8 @@ def fit_map(
             num = max(rec_lo["num_data"], 1)
             factor = 1.0
             rule = "discrepancy principle chi2 = N"
-            # chi2 = N is out of reach (beyond the search's 20 % band) at the smallest weight.
-            if rec_lo["finite"] and rec_lo["chi2"] > 1.2 * num:
+            # chi2 = N is out of reach: even the smallest weight misfits by more.
+            if rec_lo["finite"] and rec_lo["chi2"] > num:
                 dof = min(3.0 * _seen_texels(prob), 0.99 * num)
                 factor = rec_lo["chi2"] / (num - dof)
                 rule = (f"discrepancy principle with the model error estimated from the least-smoothed fit: chi2 = c N, "
