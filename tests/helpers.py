@@ -129,3 +129,53 @@ def np_latlong_bilinear64(img, d):
     a = padded[y0, x0] + fx * (padded[y0, x1] - padded[y0, x0])
     b = padded[y1, x0] + fx * (padded[y1, x1] - padded[y1, x0])
     return a + fy * (b - a)
+
+
+def mitsuba_two_ball_photo(env_image, width: int = 256, height: int = 128, fov_deg: float = 12.4,
+                           distance: float = 12.0, separation: float = 1.25, albedo: float = 0.18,
+                           spp: int = 64, seed: int = 0):
+    """A linear HDR photo (H, W, 3 float64), rendered by Mitsuba 3's path tracer, of a chrome
+    ball (``conductor``, ``Cr``) at ``(-separation, 0, 0)`` and a diffuse ball of ``albedo``
+    at ``(+separation, 0, 0)``, both of radius 1, under the lat-long ``env_image``; the
+    pinhole camera sits at ``(0, 0, distance)`` looking at the origin (vertical fov
+    ``fov_deg``, +Y up), so the camera frame is the world frame shifted. Returns the image
+    and the two outlines ``(cx, cy, r)`` (chrome, grey) in pixels: the circle fitted to
+    each ball's exact projected outline (an ellipse within a fraction of a pixel here)."""
+    import math
+
+    import mitsuba as mi
+
+    from envmap_jax.testing.photos import mitsuba_envmap_image, mitsuba_variant
+
+    mi.set_variant(mitsuba_variant())
+    scene = mi.load_dict({
+        "type": "scene", "integrator": {"type": "path", "max_depth": 3},
+        "sensor": {"type": "perspective", "fov": float(fov_deg), "fov_axis": "y",
+                   "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, distance], target=[0, 0, 0], up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": width, "height": height, "rfilter": {"type": "box"},
+                            "pixel_format": "rgb"},
+                   "sampler": {"type": "multijitter", "sample_count": spp}},
+        "chrome": {"type": "sphere", "center": [-separation, 0, 0], "radius": 1.0,
+                   "bsdf": {"type": "conductor", "material": "Cr"}},
+        "grey": {"type": "sphere", "center": [separation, 0, 0], "radius": 1.0,
+                 "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [albedo] * 3}}},
+        "env": {"type": "envmap", "bitmap": mi.Bitmap(mitsuba_envmap_image(np.asarray(env_image, np.float32)))},
+    })
+    img = np.array(mi.render(scene, spp=spp, seed=seed), np.float64)
+    t = math.tan(math.radians(fov_deg) / 2.0)
+
+    def outline(centre):
+        c = np.asarray(centre, np.float64)
+        d = c / np.linalg.norm(c)
+        a = math.asin(1.0 / np.linalg.norm(c))
+        e1 = np.cross(d, [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(d, e1)
+        phi = np.linspace(0.0, 2.0 * np.pi, 256, endpoint=False)[:, None]
+        u = math.cos(a) * d + math.sin(a) * (np.cos(phi) * e1 + np.sin(phi) * e2)
+        x = width / 2 + u[:, 0] / -u[:, 2] / t * height / 2
+        y = height / 2 - u[:, 1] / -u[:, 2] / t * height / 2
+        cx, cy = x.mean(), y.mean()
+        return float(cx), float(cy), float(np.hypot(x - cx, y - cy).mean())
+
+    return img, outline([-separation, 0.0, -distance]), outline([separation, 0.0, -distance])
