@@ -311,9 +311,7 @@ def test_cli_rotate_puts_the_sky_up_and_exposures_merge_brackets(tmp_path):
     sky = faces[(y > 0.15) & (y < 0.6)].mean()  # the sky the ball shows (between its rim and its equator)
     ground = faces[y < -0.3].mean()
     print("sky / ground", sky / ground)
-    assert sky > 5.0 * ground  # measured SKY_RATIO (true about 10)
-    # With the bracket times given, the merged photo is HDR: the ground-to-sky ratio holds
-    # across the two exposures' clip levels.
+    assert sky > 5.0 * ground  # measured 8.9 (the sky's texels at its rim, 0.8-1.3, over the ground's 0.1)
     import json
 
     rep = json.loads((tmp_path / "rep.json").read_text())
