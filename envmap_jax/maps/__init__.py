@@ -5,6 +5,7 @@ from .convert import (
     convert,
     latlong_from_convention,
     latlong_to_convention,
+    prepare,
     rotate_env,
     to_angular,
     to_cube,
@@ -12,14 +13,15 @@ from .convert import (
     to_mirrorball,
 )
 from .cubemap import CubeMap, CubeMip, PaddedCube, lookup_lod, mipmap, pad_cube
-from .latlong import LatLong
+from .latlong import LatLong, PaddedLatLong, pad_latlong
 from .lookup import EnvMap, lookup
 from .probe_maps import Angular, MirrorBall
 from .procedural import default_sky, procedural_sky, sky_radiance
-from .sphere import reflect, rotation_matrix, safe_normalize
+from .sphere import check_directions, reflect, rescale_directions, rotation_matrix, safe_normalize
 
 __all__ = [
-    "Angular", "CubeMap", "CubeMip", "EnvMap", "LatLong", "MirrorBall", "PaddedCube", "pad_cube",
+    "Angular", "CubeMap", "CubeMip", "EnvMap", "LatLong", "MirrorBall", "PaddedCube", "PaddedLatLong", "pad_cube",
+    "pad_latlong", "prepare", "check_directions", "rescale_directions",
     "convention_uv", "convert", "default_sky", "latlong_from_convention", "latlong_to_convention",
     "lookup", "lookup_lod", "mipmap", "procedural_sky", "reflect", "rotate_env", "rotation_matrix",
     "safe_normalize", "sky_radiance", "to_angular", "to_cube", "to_latlong", "to_mirrorball",

@@ -25,8 +25,8 @@ from jaxtyping import Array, Float
 from . import cubemap as _cube
 from . import latlong as _ll
 from . import probe_maps as _probe
-from .cubemap import CubeMap, PaddedCube
-from .latlong import LatLong
+from .cubemap import CubeMap, PaddedCube, pad_cube
+from .latlong import LatLong, PaddedLatLong, pad_latlong
 from .lookup import EnvMap, lookup
 from .probe_maps import Angular, MirrorBall
 from .sphere import rotate, rotation_matrix
@@ -36,7 +36,7 @@ def texel_spacing(env: EnvMap) -> float:
     """Angular spacing (radians) of the map's texels at their finest relevant place."""
     if isinstance(env, (CubeMap, PaddedCube)):
         return (math.pi / 2.0) / env.size
-    if isinstance(env, LatLong):
+    if isinstance(env, (LatLong, PaddedLatLong)):
         return math.pi / env.height
     if isinstance(env, MirrorBall):
         # Near the centre a pixel of the ball spans 2 * (2 / N) radians of reflection.
@@ -59,64 +59,89 @@ def _rotation_or_identity(rotation):
     return jnp.eye(3, dtype=jnp.float32) if rotation is None else jnp.asarray(rotation, jnp.float32)
 
 
+def prepare(env: EnvMap) -> EnvMap:
+    """The form of ``env`` that many lookups share: the seamless border of a cube map and
+    the pole rows of a lat-long map built once (:func:`pad_cube`, :func:`pad_latlong`)."""
+    if isinstance(env, CubeMap):
+        return pad_cube(env)
+    if isinstance(env, LatLong):
+        return pad_latlong(env)
+    return env
+
+
+# Fine samples per block of a blocked conversion: the working set of a block (directions,
+# values, weights) is ~40 bytes a sample, so ~40 MB whatever the map sizes.
+BLOCK_SAMPLES = 1 << 20
+
+
 def _block_mean(vals, weights, k):
     """Solid-angle-weighted mean over k x k blocks of (..., A*k, B*k, C) fine samples."""
     *lead, ak, bk, c = vals.shape
     a, b = ak // k, bk // k
     v = (vals * weights[..., None]).reshape(*lead, a, k, b, k, c).sum(axis=(-4, -2))
     w = weights.reshape(*lead, a, k, b, k).sum(axis=(-3, -1))
-    return v / w[..., None]
+    return v / jnp.where(w > 0, w, 1.0)[..., None]
 
 
-def _cube_face_samples(face: int, fine: int, dtype=jnp.float32):
-    """Fine texel directions (fine, fine, 3), unnormalised, and their relative solid angles.
-
-    Built inside the jitted resampler (no host-to-device copy of big tables). The weight
-    ``(1 + sc^2 + tc^2)^(-3/2)`` is dOmega/dA at the fine texel centre (midpoint rule; only
-    ratios within a block matter, and they are exact to O(1/fine^2))."""
-    c = (jnp.arange(fine, dtype=dtype) + 0.5) / fine * 2.0 - 1.0
-    tc, sc = jnp.meshgrid(c, c, indexing="ij")
-    one = jnp.ones_like(sc)
-    p = ((one, -tc, -sc), (-one, -tc, sc), (sc, one, tc), (sc, -one, -tc), (sc, -tc, one), (-sc, -tc, -one))[face]
-    w = (1.0 + sc * sc + tc * tc) ** -1.5
-    return jnp.stack(p, axis=-1), w
+def _blocked_rows(rows: int, fine_per_row: int, k: int) -> tuple[int, int]:
+    """Target rows per block and the number of blocks (the last may overrun, then is cut)."""
+    per_block = max(1, min(rows, BLOCK_SAMPLES // max(1, fine_per_row * k)))
+    return per_block, -(-rows // per_block)
 
 
 @functools.partial(jax.jit, static_argnames=("size", "k"))
 def _to_cube_jit(env, rotation, size, k):
-    faces = []
-    for f in range(6):
-        d, w = _cube_face_samples(f, size * k)
-        faces.append(_block_mean(lookup(env, rotate(rotation.T, d)), w, k))
-    return jnp.stack(faces, axis=0)
+    src = prepare(env)
+    fine = size * k
+    rb, nb = _blocked_rows(size, fine, k)
+    col = (jnp.arange(fine, dtype=jnp.float32) + 0.5) / fine * 2.0 - 1.0
+
+    def block(key):
+        face, b = key[0], key[1]
+        row = (b * (rb * k) + jnp.arange(rb * k)).astype(jnp.float32)
+        tc, sc = jnp.meshgrid((row + 0.5) / fine * 2.0 - 1.0, col, indexing="ij")
+        # dOmega/dA at the fine texel centre (midpoint rule; only ratios within a block
+        # matter, exact to O(1/fine^2)).
+        w = (1.0 + sc * sc + tc * tc) ** -1.5
+        d = _cube._face_point(face, sc, tc, jnp)
+        return _block_mean(lookup(src, rotate(rotation.T, d)), w, k)
+
+    keys = jnp.stack([jnp.repeat(jnp.arange(6), nb), jnp.tile(jnp.arange(nb), 6)], axis=-1)
+    out = jax.lax.map(block, keys)  # (6 nb, rb, S, C)
+    return out.reshape(6, nb * rb, size, -1)[:, :size]
 
 
-@functools.partial(jax.jit, static_argnames=("height", "width", "k", "rows_per_block"))
-def _to_latlong_jit(env, rotation, height, width, k, rows_per_block):
+@functools.partial(jax.jit, static_argnames=("height", "width", "k"))
+def _to_latlong_jit(env, rotation, height, width, k):
+    src = prepare(env)
     fw = width * k
+    rb, nb = _blocked_rows(height, fw, k)
     u = (jnp.arange(fw, dtype=jnp.float32) + 0.5) / fw
-    blocks = []
-    for r0 in range(0, height, rows_per_block):
-        r1 = min(height, r0 + rows_per_block)
-        v = (jnp.arange(r0 * k, r1 * k, dtype=jnp.float32) + 0.5) / (height * k)
-        vv, uu = jnp.meshgrid(v, u, indexing="ij")
+
+    def block(b):
+        row = (b * (rb * k) + jnp.arange(rb * k)).astype(jnp.float32)
+        vv, uu = jnp.meshgrid((row + 0.5) / (height * k), u, indexing="ij")
         d = _ll.uv_to_dir(uu, vv)
-        # a lat-long texel's solid angle is exactly proportional to sin(theta) at its centre
-        w = jnp.sin(jnp.pi * vv)
-        blocks.append(_block_mean(lookup(env, rotate(rotation.T, d)), w, k))
-    return jnp.concatenate(blocks, axis=0)
+        # a lat-long texel's solid angle is exactly proportional to sin(theta) at its
+        # centre; rows past the last (v > 1, cut below) get |sin| so no mean divides by 0
+        w = jnp.abs(jnp.sin(jnp.pi * vv))
+        return _block_mean(lookup(src, rotate(rotation.T, d)), w, k)
+
+    out = jax.lax.map(block, jnp.arange(nb))  # (nb, rb, W, C)
+    return out.reshape(nb * rb, width, -1)[:height]
 
 
 def to_cube(env: EnvMap, size: int, supersample: int | None = None, rotation=None) -> CubeMap:
     """Resample any map to a ``CubeMap`` of face size ``size`` (area-correct, see module doc).
 
     ``rotation``: optional 3x3 matrix R; the result is the map rotated by R,
-    ``L_out(w) = L_in(R^T w)``.
+    ``L_out(w) = L_in(R^T w)``. Blocked: the memory beyond the input and the output is
+    bounded (:data:`BLOCK_SAMPLES` fine samples at a time), whatever the sizes.
     """
     if size < 1:
         raise ValueError(f"cube face size must be positive, got {size}")
     k = supersample or _auto_supersample(env, (math.pi / 2.0) / size)
-    return CubeMap(_to_cube_jit(env, _rotation_or_identity(rotation), size, k))
+    return CubeMap(_to_cube_jit(env, _rotation_or_identity(rotation), int(size), int(k)))
 
 
 def to_latlong(
@@ -126,26 +151,52 @@ def to_latlong(
     supersample: int | None = None,
     rotation=None,
 ) -> LatLong:
-    """Resample any map to a ``LatLong`` of ``height`` x ``width`` (default 2 * height)."""
+    """Resample any map to a ``LatLong`` of ``height`` x ``width`` (default 2 * height).
+
+    Blocked like :func:`to_cube`.
+    """
     width = 2 * height if width is None else width
     if height < 1 or width < 1:
         raise ValueError(f"lat-long size must be positive, got {height}x{width}")
     k = supersample or _auto_supersample(env, math.pi / height)
-    rows_per_block = max(1, min(height, (1 << 22) // max(1, width * k * k)))  # bounded memory
-    return LatLong(_to_latlong_jit(env, _rotation_or_identity(rotation), height, width, k, rows_per_block))
+    return LatLong(_to_latlong_jit(env, _rotation_or_identity(rotation), int(height), int(width), int(k)))
 
 
 def _probe_weights(kind: str, n: int) -> np.ndarray:
-    """Solid angle per pixel (N, N) of a probe image; 0 outside the disc."""
+    """Solid angle per pixel (N, N) of a probe image; 0 outside the disc (float64 numpy,
+    for tests and references; the conversion computes the same in-jit)."""
     a, b = _probe.pixel_ab(n)
-    rho = np.sqrt(a * a + b * b)
-    da = (2.0 / n) ** 2
+    return np.asarray(_probe_weight_ab(kind, a, b, np, 2.0 / n))
+
+
+def _probe_weight_ab(kind, a, b, xp, pixel):
+    rho = xp.sqrt(a * a + b * b)
+    da = pixel * pixel
     if kind == "mirrorball":
-        w = np.full((n, n), 4.0 * da)
+        w = xp.full_like(a, 4.0 * da)
     else:
-        theta = np.pi * np.minimum(rho, 1.0)
-        w = np.pi**2 * np.where(rho > 1e-12, np.sin(theta) / np.maximum(theta, 1e-12), 1.0) * da
-    return np.where(rho <= 1.0, w, 0.0)
+        theta = np.pi * xp.minimum(rho, 1.0)
+        small = rho <= 1e-12
+        w = np.pi**2 * xp.where(small, 1.0, xp.sin(theta) / xp.where(small, 1.0, theta)) * da
+    return xp.where(rho <= 1.0, w, 0.0)
+
+
+@functools.partial(jax.jit, static_argnames=("size", "kind", "k"))
+def _to_probe_jit(env, rotation, size, kind, k):
+    src = prepare(env)
+    fine = size * k
+    rb, nb = _blocked_rows(size, fine, k)
+    a = (jnp.arange(fine, dtype=jnp.float32) + 0.5) / fine * 2.0 - 1.0
+
+    def block(bi):
+        row = (bi * (rb * k) + jnp.arange(rb * k)).astype(jnp.float32)
+        bb, aa = jnp.meshgrid(1.0 - (row + 0.5) / fine * 2.0, a, indexing="ij")
+        w = _probe_weight_ab(kind, aa, bb, jnp, 2.0 / fine)
+        d = _probe.mirrorball_ab_to_dir(aa, bb) if kind == "mirrorball" else _probe.angular_ab_to_dir(aa, bb)
+        return _block_mean(lookup(src, rotate(rotation.T, d)), w, k)
+
+    out = jax.lax.map(block, jnp.arange(nb))
+    return out.reshape(nb * rb, size, -1)[:size]
 
 
 def _to_probe(env: EnvMap, size: int, kind: str, supersample: int | None, rotation) -> jnp.ndarray:
@@ -153,14 +204,7 @@ def _to_probe(env: EnvMap, size: int, kind: str, supersample: int | None, rotati
         raise ValueError(f"probe size must be positive, got {size}")
     spacing = (4.0 if kind == "mirrorball" else 2.0 * math.pi) / size
     k = supersample or _auto_supersample(env, spacing)
-    fine = size * k
-    dirs, _ = _probe.probe_texel_directions(kind, fine)
-    w = jnp.asarray(_probe_weights(kind, fine), jnp.float32)
-    r = _rotation_or_identity(rotation)
-    vals = lookup(env, rotate(r.T, dirs)) * w[..., None]
-    num = vals.reshape(size, k, size, k, -1).sum(axis=(1, 3))
-    den = w.reshape(size, k, size, k).sum(axis=(1, 3))
-    return jnp.where(den[..., None] > 0, num / jnp.where(den > 0, den, 1.0)[..., None], 0.0)
+    return _to_probe_jit(env, _rotation_or_identity(rotation), int(size), kind, int(k))
 
 
 def to_mirrorball(env: EnvMap, size: int, supersample: int | None = None, rotation=None) -> MirrorBall:
@@ -184,7 +228,7 @@ def rotate_env(env: EnvMap, rotation=None, *, yaw: float = 0.0, pitch: float = 0
     k = supersample or _auto_supersample(env, texel_spacing(env))
     if isinstance(env, (CubeMap, PaddedCube)):
         return to_cube(env, env.size, k, rotation=r)
-    if isinstance(env, LatLong):
+    if isinstance(env, (LatLong, PaddedLatLong)):
         return to_latlong(env, env.height, env.width, k, rotation=r)
     if isinstance(env, MirrorBall):
         return to_mirrorball(env, env.image.shape[0], k, rotation=r)

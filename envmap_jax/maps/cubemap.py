@@ -246,20 +246,34 @@ def _gather(flat, idx):
     return jax.lax.gather(flat, idx[..., None], dn, slice_sizes=(1, flat.shape[1]), mode="promise_in_bounds")
 
 
+@jax.custom_jvp
 def materialize(*arrays):
-    """The arrays unchanged, computed once before their consumers.
+    """The arrays unchanged, computed once before their consumers (identity JVP).
 
     XLA's CPU fuser would otherwise inline the face selection into every gathered element
-    (C channels x 4 texels each recompute it). A reduction is never fused into a consumer,
-    so each array goes through ``max(a, lowest)`` over a length-2 axis, which is ``a``
-    (its derivative is 1). ``lax.optimization_barrier`` would be the natural tool, but the
-    CPU compiler removes it before fusion.
+    (C channels x 4 texels each recompute it). A reduction is never fused into a loop
+    consumer, so each array goes through an integer ``max(bits, INT_MIN)`` over a
+    length-2 axis, which is the array itself (floats pass as their bit patterns: an
+    integer reduction is also kept out of the YNNPACK fusions, where a float one is slow).
+    ``lax.optimization_barrier`` would be the natural tool, but the CPU compiler removes
+    it before fusion.
     """
     out = []
     for a in arrays:
-        low = jnp.iinfo(a.dtype).min if jnp.issubdtype(a.dtype, jnp.integer) else -jnp.inf
-        out.append(jnp.max(jnp.stack([a, jnp.full_like(a, low)], axis=-1), axis=-1))
+        bits = a if jnp.issubdtype(a.dtype, jnp.integer) else jax.lax.bitcast_convert_type(a, _int_like(a.dtype))
+        low = jnp.full_like(bits, jnp.iinfo(bits.dtype).min)
+        kept = jnp.max(jnp.stack([bits, low], axis=-1), axis=-1)
+        out.append(kept if kept.dtype == a.dtype else jax.lax.bitcast_convert_type(kept, a.dtype))
     return tuple(out)
+
+
+def _int_like(dtype):
+    return {2: jnp.int16, 4: jnp.int32, 8: jnp.int64}[jnp.dtype(dtype).itemsize]
+
+
+@materialize.defjvp
+def _materialize_jvp(primals, tangents):
+    return materialize(*primals), tuple(tangents)
 
 
 def bilinear4(flat, i00, i01, i10, i11, fx, fy):

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .cubemap import bilinear4, materialize
+from .cubemap import _gather, bilinear4, materialize
 from .sphere import _TINY, check_directions, rescale_directions, safe_atan2, safe_sqrt
 
 
@@ -118,56 +118,104 @@ def _row_at(row, u):
     return (1.0 - f) * row[j0] + f * row[(j0 + 1) % w]
 
 
-def _pole_gradient_term(img, dirs, at_pole):
-    """Zero in value; its gradient at the poles is the central-difference limit (module doc).
+def _pole_slopes(img):
+    """Central-difference slopes across each pole, ``(gx, gz)``, each (2, C): north, south.
 
-    ``(x - stop_gradient(x)) gx + (z - stop_gradient(z)) gz`` over ``|y|``, where
-    ``gx = (R(u(+x)) - R(u(-x))) / (2 theta_0)``: ``u(+x) = 1/4, u(-x) = 3/4, u(+z) = 1/2,
-    u(-z) = 0`` on the first row (north) or the last (south).
+    ``gx = (R(u(+x)) - R(u(-x))) / (2 theta_0)`` with ``u(+x) = 1/4, u(-x) = 3/4,
+    u(+z) = 1/2, u(-z) = 0`` on the first row (north) or the last (south).
     """
-    h = img.shape[0]
-    inv_2theta0 = h / np.pi  # 1 / (2 theta_0), theta_0 = pi / (2 H)
-    x, y, z = dirs[..., 0], dirs[..., 1], dirs[..., 2]
+    inv_2theta0 = img.shape[0] / np.pi  # theta_0 = pi / (2 H)
     rows = (img[0], img[-1])
-    gx = [(_row_at(r, 0.25) - _row_at(r, 0.75)) * inv_2theta0 for r in rows]
-    gz = [(_row_at(r, 0.5) - _row_at(r, 0.0)) * inv_2theta0 for r in rows]
-    north = (y > 0)[..., None]
-    gx = jnp.where(north, gx[0], gx[1])
-    gz = jnp.where(north, gz[0], gz[1])
+    gx = jnp.stack([(_row_at(r, 0.25) - _row_at(r, 0.75)) * inv_2theta0 for r in rows])
+    gz = jnp.stack([(_row_at(r, 0.5) - _row_at(r, 0.0)) * inv_2theta0 for r in rows])
+    return gx, gz
+
+
+@jax.custom_jvp
+def _with_pole_gradient(out, dirs, at_pole, gx, gz):
+    """``out`` unchanged; its JVP adds, at the poles, the slope ``(dx gx + dz gz) / |y|``
+    (module doc). Free in a forward pass. No tangent in ``gx, gz``: the added term is zero."""
+    return out
+
+
+@_with_pole_gradient.defjvp
+def _with_pole_gradient_jvp(primals, tangents):
+    out, dirs, at_pole, gx, gz = primals
+    d_out, d_dirs = tangents[0], tangents[1]
+    y = dirs[..., 1]
     ay = jnp.abs(y)
     on = at_pole & (ay > 0)  # not the zero vector
     inv_y = jnp.where(on, 1.0 / jnp.where(on, ay, 1.0), 0.0)[..., None]
-    dx = (x - jax.lax.stop_gradient(x))[..., None]
-    dz = (z - jax.lax.stop_gradient(z))[..., None]
-    return (dx * gx + dz * gz) * inv_y
+    north = (y > 0)[..., None]
+    slope = d_dirs[..., 0:1] * jnp.where(north, gx[0], gx[1]) + d_dirs[..., 2:3] * jnp.where(north, gz[0], gz[1])
+    return out, d_out + slope * inv_y
+
+
+class PaddedLatLong(eqx.Module):
+    """A lat-long map with its lookup border built once (see :func:`pad_latlong`).
+
+    ``padded``: (H+2, W+1, C): the pole values (row means) above and below, and column 0
+    repeated at the right, so the longitude wrap needs no integer modulo (slow on XLA's
+    CPU backend). ``slope_x``, ``slope_z``: (2, C) central-difference slopes across the
+    north and south poles (module doc). Pays when one map serves many lookup calls
+    (conversions, rendering loops).
+    """
+
+    padded: Float[Array, "H+2 W+1 C"]
+    slope_x: Float[Array, "2 C"]
+    slope_z: Float[Array, "2 C"]
+
+    @property
+    def height(self) -> int:
+        return int(self.padded.shape[0]) - 2
+
+    @property
+    def width(self) -> int:
+        return int(self.padded.shape[1]) - 1
+
+    @property
+    def channels(self) -> int:
+        return int(self.padded.shape[2])
+
+    @property
+    def image(self) -> Float[Array, "H W C"]:
+        return self.padded[1:-1, :-1]
+
+
+def pad_latlong(env: LatLong) -> PaddedLatLong:
+    """Build the lookup border once; differentiable (row means and a copied column)."""
+    img = env.image
+    h, w, c = img.shape
+    top = jnp.broadcast_to(img[:1].mean(axis=1, keepdims=True), (1, w, c))
+    bot = jnp.broadcast_to(img[-1:].mean(axis=1, keepdims=True), (1, w, c))
+    padded = jnp.concatenate([top, img, bot], axis=0)
+    padded = jnp.concatenate([padded, padded[:, :1]], axis=1)
+    gx, gz = _pole_slopes(img)
+    return PaddedLatLong(padded, gx, gz)
 
 
 def lookup_latlong(
-    env: LatLong, dirs: Float[Array, "... 3"], filter: str = "bilinear"
+    env: LatLong | PaddedLatLong, dirs: Float[Array, "... 3"], filter: str = "bilinear"
 ) -> Float[Array, "... C"]:
     """Radiance of a lat-long map looking along ``dirs``; bilinear (seamless) or nearest.
 
     Gradients with respect to ``dirs`` are exact everywhere off the poles and the
     central-difference limit on them (module doc).
     """
-    img = env.image
-    h, w, c = img.shape
+    if filter not in ("bilinear", "nearest"):
+        raise ValueError(f"unknown filter {filter!r}; use 'bilinear' or 'nearest'")
     dirs = rescale_directions(check_directions(dirs))
     u, v, at_pole = _uv(dirs)
+    h, w, c = env.height, env.width, env.channels
     if filter == "nearest":
         j = jnp.clip(jnp.floor(u * w), 0, w - 1).astype(jnp.int32)
         i = jnp.clip(jnp.floor(v * h), 0, h - 1).astype(jnp.int32)
-        return img.reshape(-1, c)[i * w + j]
-    if filter != "bilinear":
-        raise ValueError(f"unknown filter {filter!r}; use 'bilinear' or 'nearest'")
-    # Padded image: pole rows above and below, and column 0 repeated at the right so the
-    # longitude wrap needs no integer modulo (slow on XLA's CPU backend).
-    top = jnp.broadcast_to(img[:1].mean(axis=1, keepdims=True), (1, w, c))
-    bot = jnp.broadcast_to(img[-1:].mean(axis=1, keepdims=True), (1, w, c))
-    padded = jnp.concatenate([top, img, bot], axis=0)
-    padded = jnp.concatenate([padded, padded[:, :1]], axis=1)
+        if isinstance(env, PaddedLatLong):
+            return _gather(env.padded.reshape(-1, c), (i + 1) * (w + 1) + j)
+        return _gather(env.image.reshape(-1, c), i * w + j)
+    padded = env if isinstance(env, PaddedLatLong) else pad_latlong(env)
     wp = w + 1
-    flat = padded.reshape(-1, c)
+    flat = padded.padded.reshape(-1, c)
     x = u * w - 0.5
     x = jnp.where(x < 0.0, x + w, x)
     # Row coordinate in the padded image, whose first and last rows hold the pole values.
@@ -182,4 +230,4 @@ def lookup_latlong(
     base = y0f.astype(jnp.int32) * wp + x0f.astype(jnp.int32)
     base, fx, fy = materialize(base, fx, fy)
     out = bilinear4(flat, base, base + 1, base + wp, base + wp + 1, fx, fy)
-    return out + _pole_gradient_term(img, dirs, at_pole)
+    return _with_pole_gradient(out, dirs, at_pole, padded.slope_x, padded.slope_z)

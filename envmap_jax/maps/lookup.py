@@ -5,11 +5,11 @@ from __future__ import annotations
 from jaxtyping import Array, Float
 
 from .cubemap import CubeMap, CubeMip, PaddedCube, lookup_cube, lookup_lod
-from .latlong import LatLong, lookup_latlong
+from .latlong import LatLong, PaddedLatLong, lookup_latlong
 from .probe_maps import Angular, MirrorBall, lookup_probe
 from .sphere import check_directions
 
-EnvMap = CubeMap | PaddedCube | LatLong | MirrorBall | Angular
+EnvMap = CubeMap | PaddedCube | LatLong | PaddedLatLong | MirrorBall | Angular
 
 
 def lookup(env: EnvMap, dirs: Float[Array, "... 3"], filter: str = "bilinear") -> Float[Array, "... C"]:
@@ -26,10 +26,10 @@ def lookup(env: EnvMap, dirs: Float[Array, "... 3"], filter: str = "bilinear") -
     dirs = check_directions(dirs)
     if isinstance(env, (CubeMap, PaddedCube)):
         return lookup_cube(env, dirs, filter)
-    if isinstance(env, LatLong):
+    if isinstance(env, (LatLong, PaddedLatLong)):
         return lookup_latlong(env, dirs, filter)
     if isinstance(env, (MirrorBall, Angular)):
         return lookup_probe(env, dirs, filter)
     if isinstance(env, CubeMip):
         return lookup_lod(env, dirs, 0.0)
-    raise TypeError(f"lookup needs a CubeMap, PaddedCube, LatLong, MirrorBall or Angular map, not {type(env).__name__}")
+    raise TypeError(f"lookup needs a CubeMap, PaddedCube, LatLong, PaddedLatLong, MirrorBall, Angular or CubeMip map, not {type(env).__name__}")

@@ -69,11 +69,16 @@ def rescale_directions(dirs: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
 
 
 def _rescale(dirs):
+    # The power of two from the float32 exponent field E of m = max |d_i| (m = 1.f 2^(E-127)):
+    # c = 2^(126 - E) puts m in [0.5, 1). Bit operations: jnp.frexp / ldexp cost ~10x more.
     m = jnp.maximum(jnp.maximum(jnp.abs(dirs[..., 0]), jnp.abs(dirs[..., 1])), jnp.abs(dirs[..., 2]))
-    _, e = jnp.frexp(m)  # m = f 2^e, f in [0.5, 1); e = 0 for m = 0
-    e = jnp.clip(e, -125, 125)
-    c = jnp.ldexp(jnp.ones_like(m), -e)
-    ok = e >= _MIN_SCALE_EXP + 1
+    if m.dtype != jnp.float32:
+        _, e = jnp.frexp(m)
+        e = jnp.clip(e, -1000, 1000)
+        return dirs * jnp.ldexp(jnp.ones_like(m), -e)[..., None], jnp.ldexp(jnp.ones_like(m), -e), e >= _MIN_SCALE_EXP + 1
+    biased = jax.lax.shift_right_logical(jax.lax.bitcast_convert_type(m, jnp.int32), 23) & 255
+    c = jax.lax.bitcast_convert_type(jax.lax.shift_left(jnp.clip(253 - biased, 2, 252), 23), jnp.float32)
+    ok = biased >= 127 + _MIN_SCALE_EXP
     return dirs * c[..., None], c, ok
 
 
