@@ -69,17 +69,47 @@ def test_merge_brackets_bad_input():
     ph = _brackets([0.1, 0.2], scene)
     small = photo_from_array(np.full((8, 8, 3), 0.5), hdr=False, exposure_time=0.3)
     with pytest.raises(PhotoError, match="same size"):
-        merge_brackets([ph[0], small])
-    no_t = photo_from_array(np.full((16, 16, 3), 0.5), hdr=False)
-    with pytest.raises(PhotoError, match="exposure time unknown"):
-        merge_brackets([ph[0], no_t])
+        merge_brackets([ph[0], small], register="never")
     with pytest.raises(PhotoError, match="different exposure times"):
         merge_brackets(ph, exposure_times=[0.1, 0.1])
+    with pytest.raises(PhotoError, match="2 exposure times given for 3"):
+        merge_brackets(ph + ph[:1], exposure_times=[0.1, 0.2])
+    with pytest.raises(PhotoError, match="at least two"):
+        merge_brackets(ph[:1])
+    hdr = photo_from_array(np.full((16, 16, 3), 0.5), hdr=True)
+    with pytest.raises(PhotoError, match="LDR"):
+        merge_brackets([ph[0], hdr])
+
+
+def test_merge_exposures_exif_that_disagrees_is_replaced_by_measured_times():
+    """EXIF claims 10x, the pixels say 2x: by default the merge measures the ratio (and
+    says why); insisting on the metadata raises."""
+    from envmap_jax.inverse.photo import merge_exposures
+
     rng = np.random.default_rng(2)
     varied = np.exp(rng.uniform(np.log(0.5), np.log(4.0), (40, 40, 3)))
     a, b = _brackets([0.1, 0.2], varied)
+    a, b = (photo_from_array(np.asarray(srgb(p)), hdr=False, exposure_time=t, noise=0.0) for p, t in ((a, 0.1), (b, 1.0)))
     with pytest.raises(PhotoError, match="inconsistent"):
-        merge_brackets([a, b], exposure_times=[0.1, 1.0])  # 10x claimed, 2x measured
+        merge_exposures([a, b], response="srgb", relative_exposures="metadata")
+    m = merge_exposures([a, b], response="srgb")
+    assert m.response.exposure_source == "measured" and "disagree" in m.notes[0]
+    assert m.exposure_times[1] / m.exposure_times[0] == pytest.approx(2.0, rel=0.02)  # measured 2.00
+    ok = ~np.asarray(m.photo.clipped)
+    np.testing.assert_allclose(np.asarray(m.photo.linear)[ok] / 0.1, varied[ok], rtol=0.05)
+    # the same with the response recovered from the two photos
+    m2 = merge_exposures([a, b])
+    assert m2.response.exposure_source == "measured"
+    assert m2.exposure_times[1] / m2.exposure_times[0] == pytest.approx(2.0, rel=0.05)
+    # times without EXIF are measured too, never refused
+    a0, b0 = (photo_from_array(np.asarray(srgb(p)), hdr=False, noise=0.0) for p in (a, b))
+    assert merge_exposures([a0, b0]).response.exposure_source == "measured"
+
+
+def srgb(photo):
+    from envmap_jax.inverse.response import srgb_oetf
+
+    return srgb_oetf(np.asarray(photo.linear, np.float64)).astype(np.float32)
 
 
 def test_downsample_photo_censoring():

@@ -532,6 +532,7 @@ def detect_sphere(
     min_confidence: float = 0.4,
     max_candidates: int = 6,
     fit: str = "ellipse",
+    near: tuple | None = None,
 ) -> SphereDetection:
     """Find the one ball in ``image`` and return its outline (module doc for the method).
 
@@ -548,6 +549,10 @@ def detect_sphere(
         num_rays: radial profiles of the refinement (also the coverage's denominator).
         frame_tolerance: how far (refinement pixels) the outline may leave the frame.
         fit: ``"ellipse"`` or ``"circle"``.
+        near: ``(cx, cy, r)`` where the ball is expected (e.g. found in another bracket of
+            the same view): only candidates within half its radius of it, of a radius within
+            30 % of it, are refined (it is one of them), with no ambiguity check and a
+            confidence floor of ``min(min_confidence, 0.2)``.
 
     Returns: :class:`SphereDetection` in ``image``'s pixels.
 
@@ -576,6 +581,12 @@ def detect_sphere(
              if p[1] >= min_score and p[0] >= min_significance][:max_candidates]
     # the ball filling the frame (a crop to the ball): the inscribed circle
     cands.append((0.0, "frame", 0.5 * w, 0.5 * h, 0.5 * min(w, h)))
+    if near is not None:
+        nx, ny, nr = (float(v) for v in near)
+        cands = [(0.0, "near", nx, ny, nr)] + [c for c in cands if math.hypot(c[2] - nx, c[3] - ny) < 0.5 * nr
+                                               and abs(c[4] - nr) < 0.3 * nr]
+        min_confidence = min(min_confidence, 0.2)
+        ambiguity = float("inf")
 
     sm = gaussian_filter(enc, (max(0.7, 0.5 * f / g), max(0.7, 0.5 * f / g), 0))
     grad = np.gradient(sm.sum(axis=-1))

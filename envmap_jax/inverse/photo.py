@@ -12,23 +12,31 @@ never as data.
   image, both in code units, carried to linear units by the EOTF's slope.
 * HDR (EXR, HDR): values are linear; noise is estimated from the image (Immerkaer's
   Laplacian-difference estimator, median form, robust to edges).
-* Brackets: Debevec-Malik merge ``E = sum_i w(c_i) v_i / t_i / sum_i w(c_i)`` with the hat
-  weight ``w(c) = min(c, 1 - c)`` on code values, zero where clipped; ``E`` is in units of
-  the first photo's exposure (``E t_0``). Pixels clipped in every bracket stay censored
-  at the strongest lower bound, ``clip / t_min``.
+* Brackets (:func:`merge_exposures`): registered onto one ball outline when they differ
+  (:mod:`.registration`), exposure times given, from EXIF or measured, the camera response
+  recovered from them (:mod:`.response`), then the Debevec-Malik merge
+  ``E = sum_i w(c_i) f^-1(c_i) / t_i / sum_i w(c_i)`` with the hat weight
+  ``w(c) = min(c, 1 - c)`` on code values, zero where clipped; ``E`` is in units of the
+  first photo's exposure (``E t_0``). Pixels clipped in every bracket stay censored at the
+  strongest lower bound, ``f^-1(clip) / t_min``.
+* Clipped lights (:func:`clipped_light_bound`): a light clipped in every photo has a power
+  of at least the clip level times the solid angle its clipped pixels see on the ball.
 """
 
 from __future__ import annotations
 
 import math
 import os
-from typing import Sequence
+from typing import Literal, NamedTuple, Sequence
 
 import equinox as eqx
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from ..errors import PhotoError, ShapeError
+from ..io import read_image
+from .registration import BracketRegistration, locate_brackets, resample_to_circle
+from .response import CameraResponse, recover_response, srgb_oetf, srgb_response
 
 LDR_FORMATS = ("jpeg", "png", "tiff", "bmp", "targa", "webp", "pnm")
 
@@ -37,7 +45,8 @@ class Photo(eqx.Module):
     """A linear photo: ``linear`` (H, W, 3) radiance, ``sigma`` (H, W, 3) noise std,
     ``clipped`` (H, W, 3) censored mask; ``exposure_time`` in seconds (None if unknown),
     ``hdr`` whether the source was HDR, ``source`` a name for messages, ``fov_deg`` the
-    vertical field of view from EXIF (:func:`fov_from_exif`; None if unknown)."""
+    vertical field of view from EXIF (:func:`camera_from_exif`: only for the camera's full
+    frame; None if unknown or cropped: orthographic), ``camera_reason`` why (for the report)."""
 
     linear: Float[Array, "H W 3"]
     sigma: Float[Array, "H W 3"]
@@ -46,6 +55,7 @@ class Photo(eqx.Module):
     hdr: bool = eqx.field(static=True, default=True)
     source: str = eqx.field(static=True, default="<array>")
     fov_deg: float | None = eqx.field(static=True, default=None)
+    camera_reason: str = eqx.field(static=True, default="")
 
     @property
     def height(self) -> int:
@@ -56,12 +66,16 @@ class Photo(eqx.Module):
         return int(self.linear.shape[1])
 
 
-def linearize(code: np.ndarray, response: str | float | np.ndarray = "srgb") -> tuple[np.ndarray, np.ndarray]:
+def linearize(code: np.ndarray, response: str | float | np.ndarray | CameraResponse = "srgb") -> tuple[np.ndarray, np.ndarray]:
     """Linear values and the slope ``d linear / d code`` for LDR code values in [0, 1].
 
-    ``response``: ``"srgb"`` (IEC 61966-2-1 EOTF), a number ``gamma`` (``c ** gamma``), or
-    a 1-D table of linear values for equally spaced codes (interpolated).
+    ``response``: ``"srgb"`` (IEC 61966-2-1 EOTF), a number ``gamma`` (``c ** gamma``), a
+    1-D table of linear values for equally spaced codes (interpolated), or a
+    :class:`~envmap_jax.inverse.response.CameraResponse` (per channel; ``code`` (..., 3)).
     """
+    if isinstance(response, CameraResponse):
+        lin, slope = response.to_linear(code)
+        return lin.astype(np.float32), slope.astype(np.float32)
     c = np.clip(np.asarray(code, np.float32), 0.0, 1.0)
     if isinstance(response, str):
         if response != "srgb":
@@ -166,8 +180,6 @@ def load_photo(
     are HDR. The exposure time is ``exposure_time`` if given, else EXIF ``ExposureTime``.
     Raises :class:`envmap_jax.errors.ImageReadError` for unreadable files.
     """
-    from ..io import read_image
-
     img, meta = read_image(path, linearize="none")
     is_ldr = str(meta.get("sample_type", "")).startswith(("uint", "int")) and meta.get("format") != "hdr"
     t = exposure_time if exposure_time is not None else meta.get("exposure_time")
@@ -175,8 +187,9 @@ def load_photo(
         img, hdr=not is_ldr, response=response, clip_level=clip_level, bits=int(meta.get("bit_depth") or 8),
         exposure_time=t, noise=noise, source=os.fspath(path),
     )
-    fov, _ = fov_from_exif(meta)
-    return Photo(photo.linear, photo.sigma, photo.clipped, photo.exposure_time, photo.hdr, photo.source, fov)
+    cam = camera_from_exif(meta)
+    return Photo(photo.linear, photo.sigma, photo.clipped, photo.exposure_time, photo.hdr, photo.source, cam.fov_deg,
+                 cam.reason)
 
 
 # Diagonal of the 36 x 24 mm frame: the "35 mm equivalent" focal length is defined by it
@@ -206,73 +219,268 @@ def fov_from_exif(meta: dict) -> tuple[float | None, str]:
     return math.degrees(2.0 * math.atan(half / f35)), f"EXIF 35 mm-equivalent focal length {f35:g} mm"
 
 
-def _hat(code):
-    return np.minimum(code, 1.0 - code)
+# Aspect ratios of camera sensors (and their portrait forms): the 35 mm-equivalent focal
+# length describes the diagonal of such a frame; a file of another shape was cropped.
+_SENSOR_ASPECTS = (3 / 2, 4 / 3, 16 / 9)
 
 
-def merge_brackets(photos: Sequence[Photo], exposure_times: Sequence[float] | None = None, ratio_tolerance: float = 2.0,
-                   relative_exposures: str = "metadata") -> Photo:
-    """Merge an exposure-bracketed set of LDR photos of one view into one HDR :class:`Photo`.
+class CameraChoice(NamedTuple):
+    """How the pipeline should model a photo's camera, and why (one line for the report).
 
-    Exposure times come from ``exposure_times`` or each photo's ``exposure_time`` (EXIF).
-    Raises :class:`PhotoError` if the photos differ in size, if some or all lack an
-    exposure time, if two photos share an exposure time, or if the brightness ratio
-    measured on pixels well exposed in both differs from the ratio of exposure times
-    by more than ``ratio_tolerance`` (inconsistent metadata). With
-    ``relative_exposures="measured"`` the exposure ratios are instead taken from those
-    brightness ratios (for cameras whose JPEG tone curve or auto-ISO makes EXIF times
-    disagree with the pixels, as in the olapietka set: measured 0.026 where EXIF says
-    1/16); the first photo's exposure time still sets the scale.
+    ``projection``: ``"perspective"`` (``fov_deg`` the vertical field of view) or
+    ``"orthographic"`` (``fov_deg`` None)."""
+
+    projection: Literal["perspective", "orthographic"]
+    fov_deg: float | None
+    reason: str
+
+    def to_dict(self) -> dict:
+        return {"projection": self.projection, "fov_deg": self.fov_deg, "reason": self.reason}
+
+
+def camera_from_exif(meta: dict) -> CameraChoice:
+    """The EXIF field of view (:func:`fov_from_exif`) only when the file is the camera's
+    full frame, else orthographic, with the reason.
+
+    Full frame: EXIF's pixel dimensions (``Exif:PixelXDimension / PixelYDimension``) have the
+    file's aspect ratio (the same size, or the frame resized as a whole), and that aspect
+    ratio is a sensor's (3:2, 4:3, 16:9, either orientation). A hand crop, or a square
+    crop whose editor rewrote the EXIF dimensions, fails one of these: the 35 mm figure
+    then describes a frame the file is not, and the field of view it gives is wrong.
     """
-    if relative_exposures not in ("metadata", "measured"):
-        raise ValueError(f"relative_exposures must be 'metadata' or 'measured', not {relative_exposures!r}")
+    f35 = meta.get("focal_length_35mm")
+    w, h = meta.get("width"), meta.get("height")
+    if not f35 or f35 <= 0 or not w or not h:
+        return CameraChoice("orthographic", None, "orthographic: no 35 mm-equivalent focal length in EXIF")
+    px, py = (meta.get("exif_pixel_size") or [None, None])[:2]
+    if not px or not py:
+        return CameraChoice("orthographic", None,
+                            "orthographic: EXIF gives no pixel dimensions, so the file may be a crop of the frame")
+    if abs(math.log((px / py) / (w / h))) > 0.01:
+        return CameraChoice("orthographic", None,
+                            f"orthographic: the {w}x{h} file is a crop of the camera's {int(px)}x{int(py)} frame")
+    aspect = max(w, h) / min(w, h)
+    if min(abs(math.log(aspect / a)) for a in _SENSOR_ASPECTS) > 0.01:
+        return CameraChoice("orthographic", None,
+                            f"orthographic: the {w}x{h} file's aspect ratio {aspect:.3g} is no camera sensor's "
+                            "(3:2, 4:3, 16:9), so it is a crop")
+    fov, why = fov_from_exif(meta)
+    if fov is None:
+        return CameraChoice("orthographic", None, f"orthographic: {why}")
+    resized = "" if (int(px), int(py)) == (int(w), int(h)) else f", the {int(px)}x{int(py)} frame resized"
+    return CameraChoice("perspective", fov, f"perspective {fov:.4g} deg: {why}, full frame{resized}")
+
+
+class BracketMerge(NamedTuple):
+    """Result of :func:`merge_exposures`.
+
+    ``photo``: the merged HDR :class:`Photo` (radiance in units of the first photo's
+    exposure, i.e. ``E t_0``; censored where every bracket clips); ``response``: the
+    camera response used (:class:`~envmap_jax.inverse.response.CameraResponse`, recovered
+    or sRGB), with the exposure times and how they were obtained; ``registration``: how
+    the brackets were put onto one outline (:class:`~.registration.BracketRegistration`),
+    None when they were already aligned (same size, no circle to register on);
+    ``notes``: lines for the report (measured times and why, registration, ...).
+    """
+
+    photo: Photo
+    response: CameraResponse
+    registration: BracketRegistration | None
+    notes: tuple
+
+    @property
+    def exposure_times(self) -> tuple:
+        return self.response.exposure_times
+
+    def to_dict(self) -> dict:
+        return {"response": self.response.to_dict(),
+                "registration": None if self.registration is None else self.registration.to_dict(),
+                "notes": list(self.notes)}
+
+
+def merge_exposures(
+    photos: Sequence[Photo],
+    exposure_times: Sequence[float] | None = None,
+    *,
+    response: Literal["recover", "srgb"] | CameraResponse = "recover",
+    relative_exposures: Literal["auto", "metadata", "measured"] = "auto",
+    register: Literal["auto", "always", "never"] = "auto",
+    circles: Sequence | None = None,
+    smoothness: float = 50.0,
+    ratio_tolerance: float = 2.0,
+) -> BracketMerge:
+    """Merge an exposure-bracketed set of LDR photos of one view into one HDR photo.
+
+    1. Registration (``register="auto"``: when the photos differ in size or ``circles``
+       are given; ``"always"``: also detect and compare the balls of same-size photos):
+       each ball found and every photo resampled onto the best-exposed one's outline
+       (:mod:`.registration`); pixels that fall outside a photo's frame are left out of it.
+    2. Exposure times: ``exposure_times`` (given; e.g. the CLI's ``--exposures``), else
+       EXIF when complete and consistent with the pixels, else measured from the pixels
+       the brackets share (``relative_exposures="auto"``, the default; ``"measured"``
+       forces measuring, ``"metadata"`` insists on EXIF and raises when it disagrees).
+    3. The camera response: recovered from the brackets (``response="recover"``:
+       Debevec-Malik with a smoothness prior, :func:`~.response.recover_response`), the sRGB
+       EOTF (``"srgb"``), or a given :class:`~.response.CameraResponse`. The photos' code
+       values are their linear values re-encoded by sRGB (the inverse of
+       :func:`photo_from_array`'s default linearisation).
+    4. ``E = sum_i w(c_i) f^-1(c_i) / t_i / sum_i w(c_i) * t_0``, hat weights
+       ``w(c) = min(c, 1 - c)`` on code values, zero where clipped or outside the frame;
+       noise propagated through the response's slope. Pixels clipped in every bracket stay
+       censored at the strongest lower bound ``f^-1(clip) / t_min * t_0``.
+
+    Raises :class:`PhotoError` for fewer than two photos, HDR inputs, wrong numbers of
+    times, non-positive or repeated times, or (``"metadata"``) EXIF times that disagree
+    with the pixels; :class:`~envmap_jax.errors.SphereNotFoundError` when photos of
+    different sizes must be registered and a ball cannot be found.
+    """
+    if relative_exposures not in ("auto", "metadata", "measured"):
+        raise ValueError(f"relative_exposures must be 'auto', 'metadata' or 'measured', not {relative_exposures!r}")
+    if register not in ("auto", "always", "never"):
+        raise ValueError(f"register must be 'auto', 'always' or 'never', not {register!r}")
     photos = list(photos)
     if len(photos) < 2:
         raise PhotoError("a bracketed merge needs at least two photos")
-    shapes = {p.linear.shape for p in photos}
-    if len(shapes) > 1:
-        raise PhotoError(f"bracketed photos must all have the same size; got {sorted(s[:2] for s in shapes)}")
-    if exposure_times is None:
-        times = [p.exposure_time for p in photos]
-        if any(t is None for t in times):
-            missing = [p.source for p in photos if p.exposure_time is None]
-            raise PhotoError(f"exposure time unknown for {missing}: give the exposure times or photos with EXIF ExposureTime")
+    if any(p.hdr for p in photos):
+        raise PhotoError("bracketed photos must be LDR (8/16-bit); an HDR photo needs no merge: "
+                         + ", ".join(p.source for p in photos if p.hdr))
+    names = [p.source for p in photos]
+    if exposure_times is not None:
+        times_given = [float(t) for t in exposure_times]
+        if len(times_given) != len(photos):
+            raise PhotoError(f"{len(times_given)} exposure times given for {len(photos)} photos")
+        if any(not (math.isfinite(t) and t > 0) for t in times_given):
+            raise PhotoError(f"exposure times must be positive; got {times_given}")
+        if len(set(times_given)) < len(times_given):
+            raise PhotoError(f"bracketed photos need different exposure times; got {times_given}")
     else:
-        times = list(exposure_times)
-        if len(times) != len(photos):
-            raise PhotoError(f"{len(times)} exposure times given for {len(photos)} photos")
-    times = np.asarray(times, np.float64)
-    if np.any(~np.isfinite(times)) or np.any(times <= 0):
-        raise PhotoError(f"exposure times must be positive; got {times.tolist()}")
-    if len(set(times.tolist())) < len(times):
-        raise PhotoError(f"bracketed photos need different exposure times; got {times.tolist()}")
+        times_given = None
+    exif = [p.exposure_time for p in photos]
+    notes: list[str] = []
 
-    lin = np.stack([np.asarray(p.linear, np.float64) for p in photos])
-    sig = np.stack([np.asarray(p.sigma, np.float64) for p in photos])
-    clip = np.stack([np.asarray(p.clipped) for p in photos])
-    # Code values for the hat weights (sRGB re-encoding of the linear values).
-    code = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * np.maximum(lin, 0.0031308) ** (1 / 2.4) - 0.055)
-    if relative_exposures == "measured":
-        ratios = _measured_ratios(lin, clip, code)
-        if any(r is None for r in ratios):
-            raise PhotoError("too few pixels are well exposed in two photos to measure their exposure ratio")
-        times = times[0] * np.asarray(ratios, np.float64)
+    # 1. registration onto one outline
+    lin = [np.asarray(p.linear, np.float64) for p in photos]
+    sig = [np.asarray(p.sigma, np.float64) for p in photos]
+    clip = [np.asarray(p.clipped) for p in photos]
+    code = [srgb_oetf(x) for x in lin]
+    sizes = {x.shape for x in lin}
+    reg = None
+    if register == "always" or (register == "auto" and (len(sizes) > 1 or circles is not None)):
+        reg = locate_brackets(code, circles)
+        ref = reg.circles[reg.reference]
+        valid = []
+        for i in range(len(photos)):
+            if not reg.resampled[i]:
+                valid.append(np.ones(lin[reg.reference].shape[:2], bool) if lin[i].shape == lin[reg.reference].shape
+                             else None)
+                continue
+            src = reg.circles[i]
+            code[i], inside = resample_to_circle(code[i], src, ref, reg.size)
+            lin[i], _ = resample_to_circle(lin[i], src, ref, reg.size)
+            sig[i], _ = resample_to_circle(sig[i], src, ref, reg.size)
+            c_i, _ = resample_to_circle(clip[i].astype(np.float64), src, ref, reg.size, order=0)
+            clip[i] = c_i > 0.5
+            valid.append(inside)
+        valid = [np.ones(lin[reg.reference].shape[:2], bool) if v is None else v for v in valid]
+        moved = [f"{names[i]} ({reg.shift_px[i]:.1f} px, x{reg.scale[i]:.3f})" for i in range(len(photos)) if reg.resampled[i]]
+        notes.append("brackets registered onto the ball of " + names[reg.reference]
+                     + (": " + ", ".join(moved) if moved else " (already aligned)"))
+    elif len(sizes) > 1:
+        raise PhotoError("bracketed photos must all have the same size to merge unregistered; got "
+                         + ", ".join(f"{n} {x.shape[1]}x{x.shape[0]}" for n, x in zip(names, lin)))
     else:
-        _check_ratios(lin, clip, code, times, ratio_tolerance, [p.source for p in photos])
-    w = np.where(clip, 0.0, _hat(code) + 1e-4)
+        valid = [np.ones(lin[0].shape[:2], bool) for _ in photos]
+    codes = np.stack(code)
+    valid_all = np.all(np.stack(valid), axis=0)
+
+    # 2-3. exposure times and response
+    if isinstance(response, CameraResponse) or response == "srgb":
+        resp = response if isinstance(response, CameraResponse) else srgb_response()
+        times, source, note = _times_for_fixed_response(codes, resp, times_given, exif, relative_exposures,
+                                                        ratio_tolerance, names, valid_all)
+        resp = resp._replace(exposure_times=tuple(times), exposure_source=source,
+                             exif_times=tuple(exif), note=note)
+    elif response == "recover":
+        exif_arg = None if relative_exposures == "measured" else exif
+        resp = recover_response(codes, times_given, valid=valid_all, smoothness=smoothness, exif_times=exif_arg)
+        if relative_exposures == "metadata" and times_given is None and resp.exposure_source != "exif":
+            raise PhotoError(f"exposure metadata inconsistent: {resp.note or 'EXIF exposure times missing'}")
+    else:
+        raise ValueError(f"response must be 'recover', 'srgb' or a CameraResponse; got {response!r}")
+    if resp.note:
+        notes.append(resp.note)
+    times = np.asarray(resp.exposure_times, np.float64)
+
+    # 4. the merge, through the response
+    lin_r, slope = zip(*(resp.to_linear(c) for c in codes))
+    lin_r, slope = np.stack(lin_r), np.stack(slope)
+    clip_s = np.stack(clip)
+    valid_s = np.stack(valid)[..., None]
+    # noise in code units, from each photo's sigma through the sRGB slope it was made with
+    _, srgb_slope = linearize(codes.reshape(-1, 3), "srgb")
+    sig_code = np.stack(sig) / np.maximum(srgb_slope.reshape(codes.shape), 1e-12)
+    sig_r = slope * sig_code
+    w = np.where(clip_s | ~valid_s, 0.0, np.minimum(codes, 1.0 - codes) + 1e-4)
     t = times[:, None, None, None]
     t0 = times[0]
     wsum = w.sum(axis=0)
-    est = (w * lin / t).sum(axis=0) / np.maximum(wsum, 1e-12) * t0
-    var = (w * w * sig * sig / (t * t)).sum(axis=0) / np.maximum(wsum, 1e-12) ** 2 * t0 * t0
-    all_clipped = clip.all(axis=0)
-    # Strongest lower bound: the clipped value of the shortest exposure.
-    bound = (np.where(clip, lin, 0.0) / t).max(axis=0) * t0
-    est = np.where(all_clipped, bound, est)
-    sd = np.where(all_clipped, (sig / t).min(axis=0) * t0, np.sqrt(var))
+    est = (w * lin_r / t).sum(axis=0) / np.maximum(wsum, 1e-12) * t0
+    var = (w * w * sig_r * sig_r / (t * t)).sum(axis=0) / np.maximum(wsum, 1e-12) ** 2 * t0 * t0
+    censored = (clip_s | ~valid_s).all(axis=0) & (clip_s & valid_s).any(axis=0)
+    bound = (np.where(clip_s & valid_s, lin_r, 0.0) / t).max(axis=0) * t0
+    est = np.where(censored, bound, est)
+    sd = np.where(censored, (np.where(valid_s, sig_r, np.inf) / t).min(axis=0) * t0, np.sqrt(var))
+    nothing = wsum <= 0
+    sd = np.where(nothing & ~censored, np.inf, sd)
+    if nothing.any() and not censored.all():
+        est = np.where(nothing & ~censored, 0.0, est)
     fovs = {p.fov_deg for p in photos}
-    return Photo(np.asarray(est, np.float32), np.asarray(sd, np.float32), all_clipped, float(t0), True,
-                 "merge(" + ", ".join(p.source for p in photos) + ")", fovs.pop() if len(fovs) == 1 else None)
+    reasons = {p.camera_reason for p in photos}
+    merged = Photo(np.asarray(est, np.float32), np.asarray(np.minimum(sd, 3e38), np.float32), censored, float(t0), True,
+                   "merge(" + ", ".join(names) + ")", fovs.pop() if len(fovs) == 1 and reg is None else None,
+                   reasons.pop() if len(reasons) == 1 and reg is None else
+                   "orthographic: brackets registered by resampling (a perspective camera no longer applies)")
+    return BracketMerge(merged, resp, reg, tuple(notes))
+
+
+def merge_brackets(photos: Sequence[Photo], exposure_times: Sequence[float] | None = None, ratio_tolerance: float = 2.0,
+                   relative_exposures: str = "auto", **kwargs) -> Photo:
+    """:func:`merge_exposures`' merged photo (the same arguments; ``kwargs``: ``response``,
+    ``register``, ``circles``, ``smoothness``). Kept for callers that only need the photo;
+    the report's response curve and notes come from :func:`merge_exposures`."""
+    return merge_exposures(photos, exposure_times, relative_exposures=relative_exposures,
+                           ratio_tolerance=ratio_tolerance, **kwargs).photo
+
+
+def _times_for_fixed_response(codes, resp, times_given, exif, mode, tol, names, valid):
+    """Exposure times for a fixed response: given, EXIF (checked against the pixels), or
+    the brightness ratios measured on pixels well exposed in two photos."""
+    lin = np.stack([resp.to_linear(c)[0] for c in codes])
+    clip = (codes >= 0.98) | ~valid[None, ..., None]
+    if times_given is not None:
+        return list(times_given), "given", ""
+    ratios = _measured_ratios(lin, clip, codes)
+    have_exif = all(t is not None and t > 0 for t in exif) and len(set(exif)) == len(exif)
+    if mode != "measured" and have_exif:
+        bad = [i for i, m in enumerate(ratios) if i and m is not None and not (
+            exif[i] / exif[0] / tol <= m <= exif[i] / exif[0] * tol)]
+        if not bad:
+            return list(exif), "exif", ""
+        i = bad[0]
+        note = (f"EXIF exposure times disagree with the pixels: {names[i]} is {ratios[i]:.3g}x as bright as {names[0]}, "
+                f"its exposure time ratio is {exif[i] / exif[0]:.3g}; exposure times measured from the pixels instead")
+        if mode == "metadata":
+            raise PhotoError(f"exposure metadata inconsistent: {note}")
+    else:
+        if mode == "metadata":
+            raise PhotoError(f"exposure time unknown for {[n for n, t in zip(names, exif) if t is None]}: "
+                             "give the exposure times (--exposures T1,T2,...)")
+        note = "exposure times measured from the pixels the brackets share"
+    if any(r is None for r in ratios):
+        raise PhotoError("too few pixels are well exposed in two photos to measure their exposure ratio; "
+                         "give the exposure times (--exposures T1,T2,...)")
+    scale = exif[0] if exif[0] else 1.0
+    return [scale * r for r in ratios], "measured", note
 
 
 def _measured_ratios(lin, clip, code) -> list[float | None]:
@@ -282,20 +490,6 @@ def _measured_ratios(lin, clip, code) -> list[float | None]:
         good = (~clip[0]) & (~clip[i]) & (code[0] > 0.1) & (code[0] < 0.9) & (code[i] > 0.1) & (code[i] < 0.9)
         out.append(float(np.median(lin[i][good] / np.maximum(lin[0][good], 1e-12))) if good.sum() >= 50 else None)
     return out
-
-
-def _check_ratios(lin, clip, code, times, tol, names):
-    """Refuse metadata whose exposure ratios disagree with the measured brightness ratios."""
-    for i, measured in enumerate(_measured_ratios(lin, clip, code)):
-        if i == 0 or measured is None:
-            continue
-        expected = times[i] / times[0]
-        if not (expected / tol <= measured <= expected * tol):
-            raise PhotoError(
-                f"exposure metadata inconsistent: {names[i]} is {measured:.3g}x as bright as {names[0]}, "
-                f"but its exposure time ratio is {expected:.3g} (pass relative_exposures='measured' to use "
-                "the measured ratios)"
-            )
 
 
 def downsample_photo(photo: Photo, factor: int) -> Photo:
@@ -316,7 +510,7 @@ def downsample_photo(photo: Photo, factor: int) -> Photo:
     sig = np.sqrt(np.square(blocks(photo.sigma).astype(np.float64)).sum(axis=(1, 3))) / factor**2
     clip = blocks(photo.clipped).any(axis=(1, 3))
     return Photo(np.asarray(lin, np.float32), np.asarray(sig, np.float32), clip, photo.exposure_time, photo.hdr, photo.source,
-                 photo.fov_deg)
+                 photo.fov_deg, photo.camera_reason)
 
 
 def local_max_noise(linear, sigma, relative: float, window: int) -> np.ndarray:
