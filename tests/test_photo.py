@@ -158,3 +158,66 @@ def test_local_max_noise_follows_the_brightest_neighbour():
     assert np.allclose(out[3:6, 3:6], near, rtol=1e-6)  # every pixel next to the sun, all channels
     assert np.allclose(out[0, 0], far, rtol=1e-6)
     assert np.allclose(local_max_noise(img, sig, 0.0, 3), sig)
+
+
+def test_clipped_light_bound_is_a_lower_bound_on_the_true_power():
+    """A mirror ball (orthographic) under a sky plus a small sun of known power, photographed
+    in 8 bits: the sun clips; the bound from its clipped pixels lies below its true power and
+    above the power the clip level alone could hold outside the sun."""
+    from envmap_jax.inverse.photo import clipped_light_bound
+    from envmap_jax.maps.probe_maps import mirrorball_ab_to_dir
+
+    n, r = 256, 120.0
+    cx = cy = 128.0
+    yy, xx = np.mgrid[0:n, 0:n] + 0.5
+    a, b = (xx - cx) / r, (cy - yy) / r
+    inside = a * a + b * b < 1
+    d = np.asarray(mirrorball_ab_to_dir(np.clip(a, -1, 1).astype(np.float32), np.clip(b, -1, 1).astype(np.float32)))
+    sun_dir = np.array([0.3, 0.5, 0.81])
+    sun_dir /= np.linalg.norm(sun_dir)
+    cosang = d @ sun_dir
+    half = np.radians(3.0)  # a disc of 3 deg radius
+    sun_l = 500.0
+    sun = (cosang > np.cos(half)) * sun_l
+    sky = 0.2 + 0.1 * d[..., 1]
+    lin = np.where(inside, sky + sun, 0.05)[..., None] * np.ones(3)
+    code = np.clip(np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * np.clip(lin, 0, 1) ** (1 / 2.4) - 0.055), 0, 1)
+    ph = photo_from_array(np.round(code * 255) / 255, hdr=False, noise=0.0)
+    bound = clipped_light_bound(ph, (cx, cy, r))
+    true_power = sun_l * 2 * np.pi * (1 - np.cos(half))  # radiance x solid angle of the disc
+    assert bound is not None and "at least" in bound.message and "brackets or a grey ball" in bound.message
+    assert bound.luminance_power < true_power  # measured 0.0083 vs 4.31: a bound (8-bit clips at 1)
+    # the bound is the clip level over the sun's solid angle (what the photo can prove)
+    np.testing.assert_allclose(bound.solid_angle_sr, 2 * np.pi * (1 - np.cos(half)), rtol=0.15)  # 0.00833 vs 0.00861
+    np.testing.assert_allclose(bound.luminance_power, bound.solid_angle_sr * max(bound.clip_level), rtol=0.02)
+    # a chrome ball (F ~ 0.6) raises it by 1/F
+    chrome = clipped_light_bound(ph, (cx, cy, r), reflectance=0.6)
+    assert chrome.luminance_power == pytest.approx(bound.luminance_power / 0.6, rel=1e-6)
+    assert clipped_light_bound(photo_from_array(np.full((32, 32, 3), 0.5), hdr=False), (16, 16, 15)) is None
+
+
+def test_camera_from_exif_full_frame_only():
+    from envmap_jax.inverse.photo import camera_from_exif
+
+    full = {"width": 6000, "height": 4000, "focal_length_35mm": 24.0, "exif_pixel_size": [6000, 4000]}
+    c = camera_from_exif(full)
+    assert c.projection == "perspective" and c.fov_deg == pytest.approx(2 * np.degrees(np.arctan(12 / 24)), rel=1e-9)
+    resized = camera_from_exif({**full, "width": 1500, "height": 1000})
+    assert resized.projection == "perspective" and "resized" in resized.reason
+    crop = camera_from_exif({**full, "width": 2000, "height": 1500})
+    assert crop.projection == "orthographic" and "crop" in crop.reason
+    # a square file whose editor wrote its own size into EXIF (FrostKiwi tokyo: 2960 x 2960)
+    square = camera_from_exif({"width": 2960, "height": 2960, "focal_length_35mm": 104.0, "exif_pixel_size": [2960, 2960]})
+    assert square.projection == "orthographic" and "aspect" in square.reason
+    assert camera_from_exif({"width": 10, "height": 10}).projection == "orthographic"
+    assert camera_from_exif({**full, "exif_pixel_size": [None, None]}).fov_deg is None
+
+
+@pytest.mark.data
+def test_load_photo_camera_choice_on_shared_photos(shared_data):
+    from envmap_jax.inverse.photo import load_photo
+
+    tokyo = load_photo(shared_data("probes", "frostkiwi_mirrorball", "tokyo.jpg"))
+    assert tokyo.fov_deg is None and "aspect" in tokyo.camera_reason
+    rec = load_photo(shared_data("probes", "olapietka_multiexposure", "rec1.jpg"))
+    assert rec.fov_deg is None and "no 35 mm" in rec.camera_reason

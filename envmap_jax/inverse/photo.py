@@ -529,3 +529,73 @@ def local_max_noise(linear, sigma, relative: float, window: int) -> np.ndarray:
     lin = np.asarray(linear, np.float64)
     loc = maximum_filter(lin.max(axis=-1), size=int(window), mode="nearest")[..., None]
     return np.sqrt(np.asarray(sigma, np.float64) ** 2 + (relative * loc) ** 2).astype(np.float32)
+
+
+class ClippedLightBound(NamedTuple):
+    """A lower bound on the brightest clipped light's power, seen on a mirror ball.
+
+    ``power`` (3,): at least ``sum_pixels L_clip / F * dOmega`` per channel, in radiance x
+    steradian (the photo's linear units times sr, the unit of a light's power in the fit
+    report); ``luminance_power`` the same for luminance (Rec. 709 weights);
+    ``solid_angle_sr`` the directions its clipped pixels see; ``num_pixels``; ``centre_px``
+    (x, y) of the clipped region; ``clip_level`` (3,) the largest linear value it holds
+    per channel. ``message`` the line the command prints on stderr.
+    """
+
+    power: tuple
+    luminance_power: float
+    solid_angle_sr: float
+    num_pixels: int
+    centre_px: tuple
+    clip_level: tuple
+    message: str
+
+    def to_dict(self) -> dict:
+        return {"power_lower_bound": list(self.power), "luminance_power_lower_bound": self.luminance_power,
+                "solid_angle_sr": self.solid_angle_sr, "num_pixels": self.num_pixels,
+                "centre_px": list(self.centre_px), "clip_level": list(self.clip_level), "message": self.message}
+
+
+def clipped_light_bound(photo: Photo, circle, *, reflectance: float | Sequence[float] = 1.0,
+                        margin: float = 0.98) -> ClippedLightBound | None:
+    """The lower bound on the power of the brightest light that clips on the ball (None
+    when no pixel on the ball is censored).
+
+    Censored pixels are lower bounds (:class:`Photo`): the radiance they see is at least
+    ``value / F`` (``F`` the ball's reflectance, ``reflectance``; 1 for a mirror, ~0.6 for
+    chrome at normal incidence: give the ball's, a lower ``F`` raises the bound). On an
+    orthographic mirror ball every pixel sees the same solid angle, ``dOmega = 4 / r^2``
+    (the disc of radius ``r`` pixels maps onto the whole sphere, ``dOmega = 4 dA`` in units
+    of the radius; :mod:`envmap_jax.maps.probe_maps`), so a connected clipped region of
+    ``n`` pixels holds a light of power at least ``sum value / F * 4 / r^2``. The brightest
+    light is the region with the largest bound. ``circle``: ``(cx, cy, r)`` pixels;
+    pixels within ``margin`` of the radius count (the rim's pixels see more than their share).
+    """
+    from scipy.ndimage import label
+
+    cx, cy, r = (float(v) for v in circle)
+    h, w = photo.height, photo.width
+    yy, xx = np.mgrid[0:h, 0:w] + 0.5
+    on_ball = np.hypot(xx - cx, yy - cy) < margin * r
+    clipped = np.asarray(photo.clipped).any(axis=-1) & on_ball
+    if not clipped.any():
+        return None
+    lab, n = label(clipped, structure=np.ones((3, 3)))
+    lin = np.asarray(photo.linear, np.float64)
+    refl = np.broadcast_to(np.asarray(reflectance, np.float64), (3,))
+    d_omega = 4.0 / (r * r)
+    # per region: the bound sums every pixel of it (a clipped channel at its clip value, the
+    # others at their measured value: also at least what the light gives there)
+    sums = np.stack([np.bincount(lab.ravel(), weights=lin[..., c].ravel(), minlength=n + 1)[1:] for c in range(3)], -1)
+    power = sums / refl * d_omega
+    lum = power @ np.array([0.2126, 0.7152, 0.0722])
+    k = int(np.argmax(lum))
+    region = lab == k + 1
+    npx = int(region.sum())
+    ys, xs = np.nonzero(region)
+    clip_lvl = tuple(float(v) for v in lin[region].max(axis=0))
+    p = tuple(float(v) for v in power[k])
+    msg = (f"the brightest light is clipped: its power is at least {lum[k]:.4g} (luminance x sr; RGB {p[0]:.4g}, "
+           f"{p[1]:.4g}, {p[2]:.4g}; {npx} clipped pixels, {npx * d_omega:.3g} sr); give brackets or a grey ball")
+    return ClippedLightBound(p, float(lum[k]), float(npx * d_omega), npx, (float(xs.mean() + 0.5), float(ys.mean() + 0.5)),
+                             clip_lvl, msg)
