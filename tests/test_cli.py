@@ -14,8 +14,8 @@ from envmap_jax.io import read_envmap, write_envmap
 CLI = [sys.executable, "-m", "envmap_jax.cli"]
 
 
-def run(*args, cwd):
-    return subprocess.run(CLI + [str(a) for a in args], cwd=cwd, capture_output=True, text=True, timeout=600)
+def run(*args, cwd, timeout=600):
+    return subprocess.run(CLI + [str(a) for a in args], cwd=cwd, capture_output=True, text=True, timeout=timeout)
 
 
 @pytest.fixture
@@ -427,22 +427,17 @@ def test_usage_errors_and_warnings_are_one_line(capsys, sky, tmp_path, monkeypat
         assert ".py" not in err[0] and "UserWarning" not in err[0], err
 
 
-def test_info_on_a_fifo_does_not_hang(capsys, tmp_path):
-    import threading
-
+def test_info_on_a_fifo_does_not_hang(tmp_path):
+    """In a subprocess: a reader blocked on a FIFO holds the GIL, so a regression would
+    hang the test process itself; here it times out."""
     fifo = tmp_path / "pipe.exr"
     os.mkfifo(fifo)
-    result = {}
-    t = threading.Thread(target=lambda: result.update(rc=main(["info", str(fifo)])), daemon=True)
-    t.start()
-    t.join(60)
-    if t.is_alive():  # the reader blocks in open(): unblock it, then fail
-        with open(fifo, "wb"):
-            pass
-        t.join(10)
+    try:
+        r = run("info", fifo, cwd=tmp_path, timeout=120)
+    except subprocess.TimeoutExpired:
         pytest.fail("info on a FIFO hung")
-    err = capsys.readouterr().err.strip().splitlines()
-    assert result["rc"] == 2 and len(err) == 1 and "regular file" in err[0], err
+    lines = [l for l in r.stderr.splitlines() if l.strip()]
+    assert r.returncode == 2 and len(lines) == 1 and "regular file" in lines[0], r.stderr
 
 
 def test_convert_reads_mirror_ball_and_angular_images(capsys, sky, tmp_path, monkeypatch):
@@ -569,3 +564,31 @@ def test_keyword_suggestions_are_given_as_the_commands_options():
 def _fit_options(parser):
     sub = next(a for a in parser._actions if a.choices and "fit" in a.choices).choices["fit"]
     return sub._option_string_actions
+
+
+def test_fit_on_a_panorama_without_a_ball(capsys, tmp_path):
+    """A lat-long panorama given to `fit` (there is no ball in it): exit 2, one line, no
+    output (it used to "detect" a ball of r = 15 and fit it)."""
+    from envmap_jax.io import write_image
+
+    img = np.asarray(E.procedural_sky(64, "latlong").image)
+    pano = tmp_path / "pano.png"
+    write_image(pano, np.clip(0.25 * img / np.median(img), 0, 1))
+    rc, _, err = cli(capsys, "fit", pano, "--out", tmp_path / "env.exr", "--report", tmp_path / "r.json")
+    assert rc == 2 and len(err) == 1 and "sphere" in err[0], err
+    assert leftovers(tmp_path, [pano]) == []
+
+
+def test_irradiance_convention_reads_the_map_as_convert_does(capsys, sky, tmp_path, monkeypatch):
+    """``irradiance --convention threejs`` = ``convert --from-convention threejs`` then
+    ``irradiance``: the same map, so the same irradiance (to half-float rounding)."""
+    monkeypatch.chdir(tmp_path)
+    assert cli(capsys, "convert", sky, "t.exr", "--to", "latlong", "--from-convention", "threejs")[0] == 0
+    assert cli(capsys, "irradiance", "t.exr", "a.exr", "--method", "sh", "--size", 4)[0] == 0
+    assert cli(capsys, "irradiance", sky, "b.exr", "--method", "sh", "--size", 4, "--convention", "threejs")[0] == 0
+    assert cli(capsys, "irradiance", sky, "c.exr", "--method", "sh", "--size", 4)[0] == 0
+    a, b, c = (np.asarray(read_envmap(f"{k}.exr").faces) for k in "abc")
+    np.testing.assert_allclose(b, a, rtol=2e-3)
+    assert np.abs(c - a).max() > 0.05 * np.abs(a).max()  # the convention matters for this sky
+    rc, _, err = cli(capsys, "irradiance", sky, "d.exr", "--convention", "unity")
+    assert rc == 2 and "unity" in err[0] and not os.path.exists("d.exr"), err

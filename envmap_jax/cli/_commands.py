@@ -109,6 +109,20 @@ def _read_probe(args):
     return (MirrorBall if args.from_layout == "mirrorball" else Angular)(jnp.asarray(image))
 
 
+def check_convention(name: str | None, what: str) -> None:
+    """A lat-long convention name that ``envmap_jax.maps.convert`` knows (UsageError else)."""
+    if name is None:
+        return
+    import numpy as np
+
+    from ..maps.convert import latlong_from_convention
+
+    try:
+        latlong_from_convention(np.zeros((1, 2, 3), np.float32), name)
+    except ValueError as e:
+        raise UsageError(f"{what}: {e}") from None
+
+
 def cmd_convert(args) -> int:
     from ..io import read_envmap, write_envmap
     from ..maps import rotate_env
@@ -119,6 +133,8 @@ def cmd_convert(args) -> int:
     if args.sphere is not None and not probe_in:
         raise UsageError("--sphere applies to --from mirrorball or --from angular")
     parse_sphere(args.sphere)
+    check_convention(args.convention, "--convention")
+    check_convention(args.from_convention, "--from-convention")
     # The memory estimate, from the output's size or (default size) the input's header.
     texels_in = input_texels(args.input)
     need = max(estimate_convert_bytes(args.to, args.size) if args.size else 0,
@@ -198,11 +214,13 @@ def cmd_irradiance(args) -> int:
     group = OutputGroup([args.env], [args.output], texts=[args.sh_json])
     if args.order is not None:
         check_sh_order(args.order)
+    check_convention(args.convention, "--convention")
     check_memory(f"an irradiance map at --size {args.size}", estimate_irradiance_bytes(args.size, args.order))
     check_memory(f"reading {args.env!r}", estimate_read_bytes(input_texels(args.env)))
     with group:
         env = read_envmap(args.env, nonfinite=args.nonfinite)
-        cube, report = irradiance_command(env, method=args.method, order=args.order, size=args.size)
+        cube, report = irradiance_command(env, method=args.method, order=args.order, size=args.size,
+                                          convention=args.convention)
         write_envmap(group.temp(args.output), cube, protect=[args.env])
         if args.sh_json:
             group.write_text(args.sh_json, to_json(report))
@@ -278,6 +296,9 @@ def add_parsers(sub) -> None:
                    help="SH order (at most $ENVMAP_JAX_MAX_SH_ORDER, default 16)")
     s.add_argument("--size", type=positive_int, default=32)
     s.add_argument("--sh-json", default=None, metavar="F")
+    s.add_argument("--convention", default=None,
+                   help="lat-long convention the input is stored in (threejs: as a three.js scene reads the file; "
+                        "default openexr, ours), as convert --from-convention")
     s.add_argument("--nonfinite", default="error", choices=["error", "replace"], help=NONFINITE_HELP)
     s.set_defaults(func=cmd_irradiance)
 

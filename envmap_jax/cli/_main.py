@@ -153,8 +153,7 @@ def _one_line_warnings(command: str):
             seen.add(text)
             print(f"envmap-jax {command}: warning: {text}", file=sys.stderr)
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("default")
+    with warnings.catch_warnings():  # the filters stay Python's (library deprecations hidden)
         warnings.showwarning = show
         yield
 
