@@ -35,6 +35,7 @@ from jaxtyping import Array, Bool, Float
 
 from ..errors import PhotoError, ShapeError
 from ..io import read_image
+from .noise import estimate_photo_noise
 from .registration import BracketRegistration, locate_brackets, resample_to_circle
 from .response import CameraResponse, recover_response, srgb_oetf, srgb_response
 
@@ -137,12 +138,15 @@ def photo_from_array(
     exposure_time: float | None = None,
     noise: float | Sequence[float] | None = None,
     source: str = "<array>",
+    noise_model: Literal["immerkaer", "photo"] = "immerkaer",
 ) -> Photo:
     """A :class:`Photo` from an (H, W, 3) array: linear radiance if ``hdr``, else code
     values in [0, 1] (linearised by ``response``, clipped at ``clip_level``).
 
     ``noise``: the noise std (linear units for HDR, code units for LDR) if known, else
-    estimated (:func:`estimate_noise`). Raises :class:`PhotoError` for non-finite or
+    estimated: ``noise_model="immerkaer"`` one std per channel (:func:`estimate_noise`) plus
+    the quantisation step; ``"photo"`` (LDR): per pixel, sensor noise by intensity plus
+    the JPEG quantisation read off the photo (:func:`~.noise.estimate_photo_noise`). Raises :class:`PhotoError` for non-finite or
     negative-only data, :class:`ShapeError` for a wrong shape.
     """
     img = np.asarray(image, np.float32)
@@ -159,8 +163,11 @@ def photo_from_array(
         lin, slope = linearize(img, response)
         clipped = img >= clip_level
         q = 1.0 / ((2.0**bits - 1.0) * math.sqrt(12.0))
-        s_code = np.asarray(noise, np.float64) if noise is not None else estimate_noise(img)
-        sig = slope * np.sqrt(q * q + np.square(s_code))
+        if noise is None and noise_model == "photo":
+            sig = slope * estimate_photo_noise(img, ~clipped.any(axis=-1), bits=bits).sigma
+        else:
+            s_code = np.asarray(noise, np.float64) if noise is not None else estimate_noise(img)
+            sig = slope * np.sqrt(q * q + np.square(s_code))
     return Photo(
         np.asarray(lin, np.float32), np.asarray(sig, np.float32), np.asarray(clipped), exposure_time, bool(hdr), source
     )
@@ -173,6 +180,7 @@ def load_photo(
     clip_level: float = 0.98,
     exposure_time: float | None = None,
     noise=None,
+    noise_model: Literal["immerkaer", "photo"] = "immerkaer",
 ) -> Photo:
     """Read a photo (any OpenImageIO format) as a :class:`Photo`.
 
@@ -185,7 +193,7 @@ def load_photo(
     t = exposure_time if exposure_time is not None else meta.get("exposure_time")
     photo = photo_from_array(
         img, hdr=not is_ldr, response=response, clip_level=clip_level, bits=int(meta.get("bit_depth") or 8),
-        exposure_time=t, noise=noise, source=os.fspath(path),
+        exposure_time=t, noise=noise, source=os.fspath(path), noise_model=noise_model,
     )
     cam = camera_from_exif(meta)
     return Photo(photo.linear, photo.sigma, photo.clipped, photo.exposure_time, photo.hdr, photo.source, cam.fov_deg,
