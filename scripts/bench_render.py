@@ -7,8 +7,17 @@
 - 256x256 mirror sphere at 16 spp (the issue's Mitsuba llvm_ad_rgb reference point).
 - Mesh G-buffer time with embree for the 69k-triangle Stanford bunny.
 
+Sun section (``--sun``; issue 13): glossy 64^2 spheres under maps with a sun
+(tests/sun_scenes.py: procedural 1e5 sun and rooitou_park, sun in front / beside / behind,
+roughness 0.1 / 0.3 / 0.6) against cached Mitsuba references (4096 spp x 2): error (mean,
+p99 on the sphere) and time of the lights + residual fast path (residual by filtered
+importance sampling with 64 and 256 samples, or by the split sum), the previous split-sum
+path, the reference path (512 samples) and Mitsuba itself at increasing spp (equal error);
+the first ``render`` in a fresh process from the 1k rooitou map (prefiltering and
+compilation included), and a 512^2 frame once prepared.
+
 Writes results/bench_render.json and results/bench_render.png and prints a table.
-Usage: .venv/bin/python scripts/bench_render.py [--quick]
+Usage: .venv/bin/python scripts/bench_render.py [--quick] [--sun]
 """
 
 from __future__ import annotations
@@ -164,11 +173,116 @@ def _plot(results, path):
     fig.savefig(path, dpi=110)
 
 
+def bench_sun(quick: bool = False, out: str | None = None):
+    import subprocess
+
+    import sun_scenes as ss
+    from envmap_jax.lighting.split_specular import prefilter_split
+
+    cases = [("procedural", "behind", 0.6), ("rooitou", "front", 0.3), ("rooitou", "beside", 0.1)] if quick else [
+        (s, p, r) for s in ("procedural", "rooitou") for p in ss.SUN_PLACES for r in (0.1, 0.3, 0.6)]
+    mask = mt._sphere_interior(64, 64)
+    camera = cam.look_at(mt.EYE, mt.TARGET, mt.UP, mt.FOV)
+    rows = []
+    for scene, place, r in cases:
+        env_np = ss.sun_map(scene, place)
+        if env_np is None:
+            continue
+        ref = ss.mitsuba_reference(env_np, r)
+        env = LatLong(jnp.asarray(env_np, jnp.float32))
+        row = {"scene": scene, "sun": place, "roughness": r}
+        variants = {
+            "split_fis64": dict(residual="fis", samples=64),
+            "split_fis256": dict(residual="fis", samples=256),
+            "split_splitsum": dict(residual="split_sum"),
+        }
+        for name, kw in variants.items():
+            t0 = time.perf_counter()
+            pre = prefilter_split(env, r, **kw)
+            jax.block_until_ready(pre)
+            t_pre = time.perf_counter() - t0
+            t, img = _timed(lambda: render(env, "sphere", f"ggx:{r}", camera, 64, 64, 4, prefiltered=pre), repeats=1)
+            row[name] = dict(zip(("mean", "p99"), ss.sphere_errors(img, ref, mask)), prepare_s=t_pre, render_s=t,
+                             lights=pre.describe()["num_lights"])
+        t0 = time.perf_counter()
+        old = sh.prefilter_for_split_sum(env)
+        jax.block_until_ready(old)
+        t_pre = time.perf_counter() - t0
+        t, img = _timed(lambda: render(env, "sphere", f"ggx:{r}", camera, 64, 64, 4, prefiltered=old), repeats=1)
+        row["old_split_sum"] = dict(zip(("mean", "p99"), ss.sphere_errors(img, ref, mask)), prepare_s=t_pre, render_s=t)
+        t, img = _timed(lambda: render(env, "sphere", f"ggx:{r}", camera, 64, 64, 4, method="reference",
+                                       num_samples=512), repeats=1)
+        row["reference_512"] = dict(zip(("mean", "p99"), ss.sphere_errors(img, ref, mask)), render_s=t)
+        bsdf = {"type": "roughconductor", "material": "none", "distribution": "ggx", "alpha": r * r,
+                "sample_visible": True}
+        row["mitsuba"] = []
+        for spp in (16, 64, 256, 1024):
+            scn = mt.mitsuba_scene(env_np, mt.sphere_shape(bsdf), mt.EYE, mt.TARGET, mt.UP, mt.FOV, 64, 64, spp,
+                                   sampler="independent")
+            mt.mitsuba_render(scn, spp)
+            t0 = time.perf_counter()
+            img = mt.mitsuba_render(scn, spp, seed=11)
+            row["mitsuba"].append(dict(zip(("mean", "p99"), ss.sphere_errors(img, ref, mask)), spp=spp,
+                                       render_s=time.perf_counter() - t0))
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+
+    # First render in a fresh process: 1k rooitou, 256^2 glossy sphere, 4 spp.
+    first = []
+    code = ("import time; t=time.perf_counter(); import jax, numpy as np, OpenImageIO as oiio; "
+            "from envmap_jax.maps.latlong import LatLong; from envmap_jax.render import render; "
+            "p='{p}'; img=oiio.ImageBuf(p).get_pixels(oiio.FLOAT)[..., :3]; "
+            "im=render(LatLong(jax.numpy.asarray(img)), 'sphere', 'ggx:{r}', width=256, height=256, spp=4); "
+            "jax.block_until_ready(im); print(time.perf_counter()-t)")
+    hdr = ROOT.parent / "shared" / "data" / "envmaps" / "polyhaven_1k" / "rooitou_park_1k.hdr"
+    if hdr.exists():
+        for r in ((0.3,) if quick else (0.1, 0.3, 0.6)):
+            t0 = time.perf_counter()
+            res = subprocess.run([sys.executable, "-c", code.format(p=hdr, r=r)], capture_output=True, text=True,
+                                 cwd=str(ROOT), env={**os.environ, "JAX_COMPILATION_CACHE_DIR": ""})
+            wall = time.perf_counter() - t0
+            inner = float(res.stdout.strip().splitlines()[-1]) if res.returncode == 0 else None
+            first.append({"roughness": r, "process_wall_s": wall, "in_process_s": inner, "rc": res.returncode})
+            print("first render 1k rooitou", first[-1], flush=True)
+        # 512^2 frame once prepared.
+        import OpenImageIO as oiio
+
+        env = LatLong(jnp.asarray(oiio.ImageBuf(str(hdr)).get_pixels(oiio.FLOAT)[..., :3]))
+        for r in (0.3,):
+            pre = prefilter_split(env, r)
+            for spp in (1, 4):
+                t, _ = _timed(lambda: render(env, "sphere", f"ggx:{r}", cam.look_at(), 512, 512, spp,
+                                             prefiltered=pre), repeats=2)
+                first.append({"frame_512": True, "roughness": r, "spp": spp, "seconds": t})
+                print("512^2 frame", first[-1], flush=True)
+    outd = Path(out) if out else ROOT / "results"
+    outd.mkdir(parents=True, exist_ok=True)
+    (outd / "bench_render_sun.json").write_text(json.dumps({"cases": rows, "timings": first}, indent=2))
+    print(f"wrote {outd / 'bench_render_sun.json'}")
+    _sun_table(rows)
+
+
+def _sun_table(rows):
+    print("| scene | sun | r | fast FIS64 mean/p99 | fast FIS256 | split-sum residual | old split-sum | reference 512 |"
+          " Mitsuba 16/64/256/1024 spp mean |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        f = lambda d: f"{100 * d['mean']:.2f}/{100 * d['p99']:.1f}%"
+        mi = "/".join(f"{100 * m['mean']:.2f}" for m in r["mitsuba"])
+        print(f"| {r['scene']} | {r['sun']} | {r['roughness']} | {f(r['split_fis64'])} | {f(r['split_fis256'])} | "
+              f"{f(r['split_splitsum'])} | {f(r['old_split_sum'])} | {f(r['reference_512'])} | {mi} |")
+
+
+
 if __name__ == "__main__":
     import argparse
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="256^2, fewer spp")
     ap.add_argument("--out", default=None, help="folder for bench_render.json / .png (default results/)")
+    ap.add_argument("--sun", action="store_true", help="only the sun section (issue 13)")
     a = ap.parse_args()
-    main(quick=a.quick, out=a.out)
+    if a.sun:
+        bench_sun(quick=a.quick, out=a.out)
+    else:
+        main(quick=a.quick, out=a.out)

@@ -5,6 +5,10 @@
 - :mod:`.lights`: environment <-> directional / disc lights (median cut)
 - :mod:`.specular`: GGX-prefiltered mip chains and the split-sum table
 - :mod:`.sh_export`: SH in three.js, Filament and glTF formats; the ``irradiance`` command's work
+- :mod:`.quadrature`: texel directions, solid angles and accurate blocked sums (shared)
+- :mod:`.split`: a map as a few clustered disc lights + a smooth residual (``LightSplit``)
+- :mod:`.split_specular`: GGX shading with that split (exact BRDF on the discs, residual
+  by filtered importance sampling or the split sum)
 """
 
 from .irradiance import (
@@ -47,6 +51,9 @@ from .sh import (
     sh_rotation_matrix,
     sh_window,
 )
+from .quadrature import blocked_weighted_sum, env_texels, map_blocks, map_layout, texel_geometry, tree_sum
+from .split import LightClusters, LightSplit, find_light_clusters, select_clusters, split_env, split_lights
+from .split_specular import SplitSpecular, cap_points, disc_point_count, prefilter_split, shade_lights_ggx
 from .sh_export import export_sh, irradiance_command, sh_to_filament, sh_to_gltf, sh_to_threejs
 from .specular import (
     PrefilteredCube,
@@ -60,6 +67,8 @@ from .specular import (
     roughness_to_lod,
     split_sum_lookup,
     split_sum_table,
+    prefilter_ggx_rotated,
+    mip_sampler,
 )
 
 __all__ = [
@@ -113,5 +122,11 @@ __all__ = [
     "sh_to_gltf",
     "export_sh",
     "irradiance_command",
+    # quadrature
+    "texel_geometry", "map_layout", "env_texels", "tree_sum", "blocked_weighted_sum", "map_blocks",
+    # split
+    "LightClusters", "LightSplit", "find_light_clusters", "select_clusters", "split_env", "split_lights",
+    "SplitSpecular", "cap_points", "disc_point_count", "prefilter_split", "shade_lights_ggx",
+    "prefilter_ggx_rotated", "mip_sampler",
     "fresnel_nodes", "ggx_split_sum_fresnel", "lobe_width", "split_sum_fresnel_table", "split_sum_levels",
 ]

@@ -44,6 +44,7 @@ from ..maps.sphere import fibonacci_sphere, safe_normalize
 from . import sh as _sh
 from . import quadrature as _quad
 from .lights import Lights, brightest_texel_lights, shade_lights
+from .split import LightClusters, find_light_clusters, split_lights
 from .quadrature import env_texels, map_blocks as _map_blocks, tree_sum
 from .sh import (
     clamped_cosine_kernel,
@@ -221,6 +222,7 @@ class IrradianceModel(eqx.Module):
     num_texel_lights: int = eqx.field(static=True, default=0)
     grid: int = eqx.field(static=True, default=0)
     report: tuple = eqx.field(static=True, default=())
+    clusters: LightClusters | None = None
 
     def __call__(self, normals: Float[Array, "... 3"]) -> Float[Array, "... C"]:
         return eval_irradiance_model(self, normals)
@@ -233,12 +235,20 @@ class IrradianceModel(eqx.Module):
         """A JSON-able dict: the structure (texel lights, grid, SH order) and the choice report."""
         out = {
             "method": "auto",
-            "family": "grid" if self.grid else "sh",
+            "family": "split" if self.clusters is not None else ("grid" if self.grid else "sh"),
             "num_texel_lights": self.num_texel_lights,
             "grid_face_size": self.grid,
             "num_lights_total": self.num_lights,
             "order": self.order,
         }
+        if self.clusters is not None:
+            out["lights"] = {
+                "num_lights": self.num_lights,
+                "directions": np.asarray(self.lights.directions).tolist(),
+                "power": np.asarray(self.lights.intensities).tolist(),
+                "angular_radius_deg": np.degrees(np.asarray(self.lights.angular_radius)).tolist(),
+            }
+            out.update({f"split_{k}": v for k, v in self.clusters.report})
         for k, v in self.report:
             out[k] = [dict(r) for r in v] if k == "candidates" else v
         return out
@@ -253,7 +263,8 @@ def eval_irradiance_model(model: IrradianceModel, normals: Float[Array, "... 3"]
         basis = sh_eval(model.order, normals).astype(model.sh.dtype)[..., sel]
         out = jnp.einsum("...k,kc->...c", basis, model.sh[sel])
     if model.num_lights > 0:
-        e_l = shade_lights(model.lights, normals, directional=True)
+        # Clustered lights are discs (the cap formula); texel and grid lights are directional.
+        e_l = shade_lights(model.lights, normals, directional=model.clusters is None)
         out = e_l if out is None else out + e_l
     if out is None:
         out = jnp.zeros(normals.shape[:-1] + (model.sh.shape[-1],), model.sh.dtype)
@@ -311,14 +322,19 @@ def grid_lights(env, cells: int, exclude=None) -> Lights:
 
 
 def fit_irradiance_model(
-    env, num_lights: int, order: int, window: str | None = None, grid: int = 0, report=()
+    env, num_lights: int, order: int, window: str | None = None, grid: int = 0, report=(), clusters=None
 ) -> IrradianceModel:
     """The auto model with a given structure (jit/grad-able; static structure).
 
-    The ``num_lights`` brightest texels become exact lights; the rest of the map goes to
-    SH of ``order`` (``grid = 0``) or to :func:`grid_lights` on a cube grid of face
-    ``grid`` (then ``order`` is ignored and set to -1).
+    ``clusters`` (a :class:`~envmap_jax.lighting.split.LightClusters`, e.g. from a model
+    chosen by :func:`irradiance_auto`): the map's clustered disc lights (exact cap
+    irradiance) plus SH of ``order`` of the residual (:mod:`.split`); ``num_lights`` and
+    ``grid`` are then ignored. Otherwise the ``num_lights`` brightest texels become exact
+    lights; the rest of the map goes to SH of ``order`` (``grid = 0``) or to
+    :func:`grid_lights` on a cube grid of face ``grid`` (then ``order`` is -1).
     """
+    if clusters is not None:
+        return _fit_split_model(env, clusters, int(order), window, report)
     order = -1 if grid else int(order)
     dirs_np, omega_np, values = env_texels(env)
     chans = values.shape[-1]
@@ -346,6 +362,29 @@ def fit_irradiance_model(
     return IrradianceModel(lights, full, order, int(num_lights), 0, tuple(report))
 
 
+def _fit_split_model(env, clusters, order: int, window, report) -> IrradianceModel:
+    """Disc lights of ``clusters`` + order-``order`` SH of the residual. The residual's
+    coefficients are the map's minus the lights' texel excess (a sum over the few light
+    texels), so fitting costs one order-``order`` projection of the map."""
+    split = split_lights(env, clusters)
+    kind, shape, values = _quad.map_layout(env)
+    sel = _irradiance_bands(order)
+    w_np = _projection_weights_sel(kind, shape, order)
+    w = jnp.asarray(w_np, values.dtype)
+    coeff = _quad.blocked_weighted_sum(w, values)
+    if clusters.num_lights:
+        _, _, res_vals = _quad.map_layout(split.residual)
+        idx = clusters.texels
+        excess = values[idx] - res_vals[idx]
+        coeff = coeff - jnp.einsum("tk,tc->kc", w[idx], excess, precision=jax.lax.Precision.HIGHEST)
+    scale = _a_per_coeff(order)[sel]
+    if window:
+        scale = scale * sh_window(order, window)[sel]
+    full = jnp.zeros((_sh.num_coeffs(order), values.shape[-1]), values.dtype)
+    full = full.at[jnp.asarray(sel)].set(coeff * jnp.asarray(scale, values.dtype)[:, None])
+    return IrradianceModel(split.lights, full, order, 0, 0, tuple(report), clusters)
+
+
 @functools.lru_cache(maxsize=16)
 def _projection_weights_sel(kind: str, shape: tuple, order: int) -> np.ndarray:
     """float32 ``Y_k(w_t) Omega_t`` for the irradiance bands only (cached)."""
@@ -359,11 +398,15 @@ AUTO_ORDERS = (2, 4, 6, 8)
 AUTO_LIGHTS = (0, 4, 16, 64, 256, 1024)
 AUTO_GRIDS = (4, 8, 16, 32)
 AUTO_GRID_LIGHTS = (0, 16, 64, 256, 1024, 4096)
+AUTO_CONTRASTS = (2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0)
 _AUTO_REF_NORMALS = 6 * 32 * 32
 
 
 def _auto_cost(t: int, num_lights: int, order: int, grid: int, n_eval: int) -> float:
     """Multiply-adds per channel of fitting (one pass over the map) plus ``n_eval`` evaluations."""
+    if grid < 0:  # split family: disc lights cost ~20 multiply-adds each (the cap formula)
+        nsel = len(_irradiance_bands(order))
+        return float(t * nsel + n_eval * (nsel + 20 * num_lights))
     if grid:
         return float(3 * t + n_eval * 2 * (num_lights + 6 * grid * grid))
     nsel = len(_irradiance_bands(order))
@@ -391,11 +434,16 @@ def irradiance_auto(
     grid_light_counts: tuple[int, ...] = AUTO_GRID_LIGHTS,
     num_probes: int = 384,
     window: str | None = None,
+    contrasts: tuple[float, ...] = AUTO_CONTRASTS,
+    max_split_lights: int = 8,
 ) -> IrradianceModel:
     """Fit the ``auto`` model, choosing its structure for an error target, and report the choice.
 
     Error per normal and channel: ``|E - E_ref| / max(E_ref, 0.01 mean(E_ref))``; the
-    targets bound its mean and max. Two families of candidates:
+    targets bound its mean and max. Three families of candidates: ``split`` (the map's
+    clustered disc lights of :mod:`.split` at threshold ``contrast`` x the residual's mean,
+    at most ``max_split_lights``, with their exact cap irradiance, + order-L SH of the
+    residual; estimated the same way),
     ``sh`` (the K brightest texels as exact lights + order-L SH of the rest) and ``grid``
     (the K brightest texels + :func:`grid_lights` of the rest on a cube grid of face s).
     Each candidate's error is *estimated* at ``num_probes`` Fibonacci normals against a
@@ -480,14 +528,38 @@ def irradiance_auto(
             e = light_part(k) + eval_grid(m)
             rows.append(("grid", k, -1, cells, e))
 
+    # Split family: clustered disc lights (lighting.split) + SH of the residual.
+    split_clusters = {}
+    y_texels = None
+    for contrast in contrasts:
+        cl = find_light_clusters(env, contrast, max_split_lights)
+        if cl.num_lights == 0 or any(c.threshold == cl.threshold for c in split_clusters.values()):
+            continue
+        split_clusters[contrast] = cl
+        sp = split_lights(env, cl)
+        e_l = np.asarray(shade_lights(Lights(*(jnp.asarray(np.asarray(x, np.float64)) for x in (
+            sp.lights.directions, sp.lights.intensities, sp.lights.angular_radius))), jnp.asarray(probes)), np.float64)
+        idx = np.asarray(cl.texels)
+        excess = vals64[idx] * np.maximum(0.0, 1.0 - cl.threshold / np.maximum(lum[idx], 1e-300))[:, None]
+        y_texels = _sh._sh_eval_np(lmax, dirs_np[idx])
+        for order in orders:
+            nk = _sh.num_coeffs(order)
+            a = _a_per_coeff(order) * (sh_window(order, window) if window else 1.0)
+            c_res = c_full[:nk] - y_texels[:, :nk].T @ (excess * omega_np[idx, None])
+            e = e_l + y_probes[:, :nk] @ (a[:, None] * c_res)
+            rows.append(("split", cl.num_lights, order, -1, e, contrast))
+    rows = [r if len(r) == 6 else r + (None,) for r in rows]
+
     base_cost = _auto_cost(t, 0, 2, 0, num_normals)
     table = []
-    for fam, k, order, cells, e in rows:
+    for fam, k, order, cells, e, contrast in rows:
         rel = np.abs(e - e_ref) / denom
         table.append(
             {
                 "family": fam,
-                "num_texel_lights": int(k),
+                "contrast": contrast,
+                "num_texel_lights": int(k) if fam != "split" else 0,
+                "num_split_lights": int(k) if fam == "split" else 0,
                 "order": int(order),
                 "grid_face_size": int(cells),
                 "est_mean": float(rel.mean()),
@@ -518,6 +590,8 @@ def irradiance_auto(
         ("error_definition", "|E - E_ref| / max(E_ref, 0.01 mean E_ref), per normal and channel"),
         ("candidates", tuple(tuple(sorted(r.items())) for r in table)),
     )
+    if best["family"] == "split":
+        return fit_irradiance_model(env, 0, best["order"], window, 0, report, split_clusters[best["contrast"]])
     return fit_irradiance_model(
         env, best["num_texel_lights"], max(best["order"], 0), window, best["grid_face_size"], report
     )

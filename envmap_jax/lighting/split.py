@@ -46,7 +46,7 @@ from ..maps.sphere import safe_normalize
 from .lights import Lights, luminance
 from .quadrature import env_texels, map_layout, texel_angular_size, texel_geometry
 
-__all__ = ["LightClusters", "LightSplit", "find_light_clusters", "split_lights", "split_env"]
+__all__ = ["LightClusters", "LightSplit", "find_light_clusters", "split_lights", "split_env", "select_clusters"]
 
 DEFAULT_CONTRAST = 8.0
 DEFAULT_MAX_LIGHTS = 8
@@ -217,3 +217,17 @@ def split_lights(env, clusters: LightClusters) -> LightSplit:
 def split_env(env, contrast: float | None = DEFAULT_CONTRAST, max_lights: int = DEFAULT_MAX_LIGHTS) -> LightSplit:
     """:func:`find_light_clusters` then :func:`split_lights` (needs a concrete map)."""
     return split_lights(env, find_light_clusters(env, contrast, max_lights))
+
+
+def select_clusters(clusters: LightClusters, keep) -> LightClusters:
+    """The clusters with ``keep[k]`` true (the others' texels go back to the residual)."""
+    keep = np.asarray(keep, bool)
+    if keep.shape != (clusters.num_lights,):
+        raise ValueError(f"keep must have one entry per light ({clusters.num_lights}); got shape {keep.shape}")
+    remap = -np.ones(clusters.num_lights, np.int64)
+    remap[keep] = np.arange(int(keep.sum()))
+    lab = remap[np.asarray(clusters.labels)]
+    sel = lab >= 0
+    report = tuple(clusters.report) + (("clusters_returned_to_residual", int((~keep).sum())),)
+    return LightClusters(jnp.asarray(np.asarray(clusters.texels)[sel], jnp.int32), jnp.asarray(lab[sel], jnp.int32),
+                         clusters.threshold, int(keep.sum()), report)

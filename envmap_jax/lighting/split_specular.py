@@ -30,7 +30,9 @@ from ..maps.cubemap import CubeMap, CubeMip, mipmap
 from ..maps.sphere import dot, frame, safe_normalize
 from .lights import Lights
 from .specular import PrefilteredCube, lobe_width, prefilter_ggx_rotated
-from .split import DEFAULT_CONTRAST, DEFAULT_MAX_LIGHTS, LightSplit, find_light_clusters, split_lights
+from .split import DEFAULT_CONTRAST, DEFAULT_MAX_LIGHTS, LightSplit, find_light_clusters, select_clusters, split_lights
+
+WIDE_DEG = 5.0
 
 __all__ = [
     "SplitSpecular",
@@ -50,8 +52,8 @@ def cap_points(num: int) -> np.ndarray:
     return np.stack([(k + 0.5) / num, np.mod(k * np.pi * (3.0 - np.sqrt(5.0)), 2.0 * np.pi)], -1)
 
 
-def disc_point_count(radius: float, roughness: float) -> int:
-    """Points per disc, a power of two in [1, 256]: ``(8 a / w)^2`` for a disc of radius ``a``
+def disc_point_count(radius: float, roughness: float, max_points: int = 64) -> int:
+    """Points per disc, a power of two in [1, max_points]: ``(8 a / w)^2`` for a disc of radius ``a``
     and a lobe of half width ``w`` (:func:`lobe_width`), at least 4 for a disc wider than
     ``w / 100`` (one point suffices for a directional light)."""
     w = max(lobe_width(max(float(roughness), 1e-3)), 1e-6)
@@ -59,7 +61,7 @@ def disc_point_count(radius: float, roughness: float) -> int:
     if float(radius) > 0.01 * w:
         need = max(need, 4.0)
     k = 1
-    while k < need and k < 256:
+    while k < need and k < max_points:
         k *= 2
     return k
 
@@ -89,7 +91,7 @@ def shade_lights_ggx(
     views: Float[Array, "... 3"],
     roughness,
     fresnel,
-    num_points: int = 16,
+    num_points: int | tuple[int, ...] = 16,
 ) -> Float[Array, "... C"]:
     """Radiance reflected from disc ``lights`` by a GGX surface (module doc).
 
@@ -98,19 +100,32 @@ def shade_lights_ggx(
         normals, views: unit normals and directions toward the eye (..., 3).
         roughness: perceptual roughness (alpha = r^2), scalar or (...).
         fresnel: ``F(cos)`` -> (..., C) for ``cos = v . h`` (the material's Fresnel and tint).
-        num_points: stratified points per disc (:func:`cap_points`), static.
+        num_points: stratified points per disc (:func:`cap_points`), static: one count for
+            all lights or one per light (lights sharing a count are shaded together).
 
     Returns (..., C). Differentiable in the lights, the roughness and the Fresnel.
     """
     n = jnp.asarray(normals)
     v = jnp.asarray(views)
     dtype = lights.intensities.dtype
-    alpha = (jnp.asarray(roughness, dtype) ** 2)[..., None]
     j = lights.num_lights
     chans = lights.intensities.shape[-1]
     out = jnp.zeros(n.shape[:-1] + (chans,), dtype)
     if j == 0:
         return out
+    counts = (int(num_points),) * j if isinstance(num_points, (int, np.integer)) else tuple(int(k) for k in num_points)
+    if len(counts) != j:
+        raise ValueError(f"num_points has {len(counts)} entries for {j} lights")
+    for k in sorted(set(counts)):
+        sel = np.asarray([i for i, c in enumerate(counts) if c == k])
+        group = Lights(lights.directions[sel], lights.intensities[sel], lights.angular_radius[sel])
+        out = out + _shade_group(group, n, v, roughness, fresnel, k)
+    return out
+
+
+def _shade_group(lights, n, v, roughness, fresnel, num_points):
+    dtype = lights.intensities.dtype
+    alpha = (jnp.asarray(roughness, dtype) ** 2)[..., None]
     t, b = frame(lights.directions)  # (J, 3)
     one_minus_cos = 1.0 - jnp.cos(lights.angular_radius)  # (J,)
     pts = jnp.asarray(cap_points(int(num_points)), dtype)
@@ -125,7 +140,7 @@ def shade_lights_ggx(
         f = fresnel(jnp.clip(vdoth, 0.0, 1.0))  # (..., J, C)
         return acc + jnp.einsum("...j,...jc,jc->...c", lobe, f, lights.intensities), None
 
-    acc, _ = jax.lax.scan(body, out, pts)
+    acc, _ = jax.lax.scan(body, jnp.zeros(n.shape[:-1] + (lights.intensities.shape[-1],), dtype), pts)
     return acc / num_points
 
 
@@ -150,7 +165,7 @@ class SplitSpecular(eqx.Module):
     residual: CubeMip
     prefiltered: PrefilteredCube | None
     roughness: float = eqx.field(static=True)
-    num_points: int = eqx.field(static=True)
+    num_points: tuple = eqx.field(static=True)
     num_samples: int = eqx.field(static=True)
 
     @property
@@ -211,6 +226,13 @@ def prefilter_split(
         raise ValueError(f"residual must be 'fis' or 'split_sum'; got {residual!r}")
     if clusters is None:
         clusters = find_light_clusters(env, contrast, max_lights)
+        split = split_lights(env, clusters)
+        # A source wider than a quarter of the lobe (and than 5 degrees) is smooth at this
+        # roughness: it goes back to the residual (sampled with it) rather than costing
+        # many disc points. A sun always stays a light.
+        wide = np.asarray(split.lights.angular_radius) > max(0.25 * lobe_width(roughness), np.radians(WIDE_DEG))
+        if wide.any():
+            clusters = select_clusters(clusters, ~wide)
     split = split_lights(env, clusters)
     base = _cube_base_size(env) if base_size is None else int(base_size)
     res = split.residual if isinstance(split.residual, CubeMap) else to_cube(split.residual, base)
@@ -220,6 +242,7 @@ def prefilter_split(
         nsamp = 0
     else:
         nsamp = int(samples or residual_sample_count(roughness))
-    radius = float(np.max(np.asarray(split.lights.angular_radius))) if split.num_lights and not isinstance(
-        split.lights.angular_radius, jax.core.Tracer) else 0.01
-    return SplitSpecular(split, mipmap(res), pref, roughness, disc_point_count(radius, roughness), nsamp)
+    radii = split.lights.angular_radius
+    radii = np.full(split.num_lights, 0.01) if isinstance(radii, jax.core.Tracer) else np.asarray(radii)
+    points = tuple(disc_point_count(float(a), roughness) for a in radii)
+    return SplitSpecular(split, mipmap(res), pref, roughness, points, nsamp)

@@ -29,6 +29,7 @@ from .shading import (
     mirror_direction,
     shade,
     shade_diffuse,
+    shade_ggx_fis,
     shade_ggx_reference,
     shade_ggx_split_sum,
     shade_mirror,
@@ -44,6 +45,6 @@ __all__ = [
     "Sphere", "render", "render_gbuffer", "render_to_file", "unit_sphere",
     "CONDUCTOR_PRESETS", "background", "composite", "eye_space_reflection",
     "fresnel_conductor", "fresnel_dielectric", "fresnel_schlick", "irradiance_quadrature",
-    "mirror_direction", "shade", "shade_diffuse", "shade_ggx_reference", "shade_ggx_split_sum",
+    "mirror_direction", "shade", "shade_diffuse", "shade_ggx_fis", "shade_ggx_reference", "shade_ggx_split_sum",
     "shade_mirror", "shade_plastic",
 ]
