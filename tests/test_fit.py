@@ -322,3 +322,56 @@ def test_cli_rotate_puts_the_sky_up_and_exposures_merge_brackets(tmp_path):
     assert main(["fit", *paths, "--out", str(tmp_path / "x.exr"), "--exposures", "0.1,-1"]) == 2
     assert main(["fit", *paths, "--out", str(tmp_path / "x.exr"), "--rotate", "0,nan,0"]) == 2
     assert not (tmp_path / "x.exr").exists()
+
+
+def test_fit_config_is_typed_and_shared_by_every_layer():
+    """One FitConfig: bad values refused on construction (before any work), overrides
+    checked again, and the lower layers' defaults read from it."""
+    import inspect
+
+    from envmap_jax.inverse import FitConfig
+    from envmap_jax.inverse.config import DEFAULTS
+
+    with pytest.raises(ValueError, match="loss"):
+        FitConfig(loss="l1")
+    with pytest.raises(ValueError, match="prior_weight"):
+        FitConfig(prior_weight="gcvv")
+    with pytest.raises(ValueError, match="size"):
+        FitConfig(size=0)
+    with pytest.raises(Exception, match="roughness"):
+        FitConfig(roughness=1.5)
+    with pytest.raises(TypeError, match="unknown FitConfig"):
+        DEFAULTS.replace(sizee=8)
+    with pytest.raises(ValueError, match="face_sizes"):
+        DEFAULTS.replace(face_sizes=(32, 16))
+    assert DEFAULTS.replace(size=16).size == 16 and DEFAULTS.size == "auto"
+    with pytest.raises(Exception):
+        DEFAULTS.size = 8  # frozen
+    for fn, name, field in ((F.fit_map, "loss", DEFAULTS.data_loss), (F.fit_map, "prior", DEFAULTS.prior),
+                            (F.fit_map, "prior_weight", DEFAULTS.prior_weight), (F.fit_views, "loss", DEFAULTS.data_loss),
+                            (F.fit_views, "model_error", DEFAULTS.model_error)):
+        assert inspect.signature(fn).parameters[name].default == field, (fn.__name__, name)
+
+
+def test_fit_compile_cache_in_the_user_cache_folder(tmp_path, monkeypatch):
+    """``envmap-jax fit`` keeps compiled programs in $XDG_CACHE_HOME/envmap_jax/xla, leaves a
+    cache folder the user set alone, and ENVMAP_JAX_COMPILE_CACHE=0 switches it off."""
+    import jax
+
+    from envmap_jax.cli._fit import enable_compile_cache
+
+    saved = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+    try:
+        monkeypatch.setenv("ENVMAP_JAX_COMPILE_CACHE", "0")
+        assert enable_compile_cache() is None
+        monkeypatch.setenv("ENVMAP_JAX_COMPILE_CACHE", "1")
+        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "mine"))
+        assert enable_compile_cache() == str(tmp_path / "mine")
+        monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
+        monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+        path = enable_compile_cache()
+        assert path == str(tmp_path / "xdg" / "envmap_jax" / "xla") and (tmp_path / "xdg" / "envmap_jax" / "xla").is_dir()
+        assert jax.config.jax_compilation_cache_dir == path
+    finally:
+        jax.config.update("jax_compilation_cache_dir", saved[0])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", saved[1])

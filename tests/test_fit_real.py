@@ -65,11 +65,12 @@ def test_olapietka_brackets_merge_and_ball():
 
     ph = [load_photo(data_path("probes", "olapietka_multiexposure", f"raw{i}.jpg")) for i in (1, 2, 3)]
     assert [p.exposure_time for p in ph] == pytest.approx([1 / 10, 1 / 40, 1 / 160])
-    # This camera's JPEGs disagree with their EXIF times (auto tone curve): the merge says so...
+    # This camera's JPEGs disagree with their EXIF times (auto tone curve): trusting the
+    # metadata alone is refused...
     with pytest.raises(PhotoError, match="inconsistent"):
-        merge_brackets(ph)
-    # ...and merges with the exposure ratios measured on the pixels instead.
-    hdr = merge_brackets(ph, relative_exposures="measured")
+        merge_brackets(ph, relative_exposures="metadata")
+    # ...and by default the merge uses the exposure ratios measured on the pixels instead.
+    hdr = merge_brackets(ph)
     # the merge extends the range: fewer clipped pixels than the longest exposure alone
     assert np.asarray(hdr.clipped).mean() < 0.5 * np.asarray(ph[0].clipped).mean()
     # In the full cluttered room the detector finds two circles of similar score (the ball

@@ -3,7 +3,7 @@ the joint map, the photographer's blind spot, and bad input.
 
 No inverse crime: the photos are rendered from the ANALYTIC procedural scene
 (``sky_radiance`` evaluated in float64 at 4 x 4 sub-pixel mirror directions, chrome
-Fresnel, as ``fit.demo_fit`` renders its photo), or by Mitsuba 3 from a real Poly Haven
+Fresnel, as ``envmap_jax.demo.demo_fit`` renders its photo), or by Mitsuba 3 from a real Poly Haven
 map; the fits use the cube-texel model. Bounds are the measured values with margin (the
 measured numbers are in the comments).
 """

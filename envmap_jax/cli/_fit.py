@@ -74,7 +74,8 @@ def enable_compile_cache() -> str | None:
     except OSError:
         return None
     jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    # Every program, however quick to compile: a fit runs hundreds of small ones.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return path
 
 
@@ -207,7 +208,10 @@ def cmd_fit(args) -> int:
 
 
 def add_fit_parser(sub) -> None:
-    s = sub.add_parser("fit", help="recover an HDR map from photos of a shiny sphere")
+    s = sub.add_parser("fit", help="recover an HDR map from photos of a shiny sphere",
+                       epilog="Compiled programs are kept in $XDG_CACHE_HOME/envmap_jax/xla (default "
+                              "~/.cache/envmap_jax/xla) so later calls skip compilation; "
+                              "ENVMAP_JAX_COMPILE_CACHE=0 switches that off.")
     s.add_argument("photos", nargs="+")
     s.add_argument("--out", required=True)
     s.add_argument("--size", default="auto")

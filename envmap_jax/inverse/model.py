@@ -236,8 +236,8 @@ def sphere_centre(view: ProbeView) -> Float[Array, "3"]:
 def perspective_hit(camera, centre: Float[Array, "3"], x: Float[Array, "..."], y: Float[Array, "..."],
                      width: int, height: int):
     """Unit camera rays ``u`` through ``(x, y)``, the unit ball's normal where they hit it
-    (ball at ``centre``, camera frame) and the hit mask. Under one jit: run op by op,
-    each new sample shape cost ~4.6 s of small compilations (measured), jitted ~1 s."""
+    (ball at ``centre``, camera frame) and the hit mask, under one jit (op by op, every
+    new sample shape would cost many small compilations)."""
     _, u = rays_from_raster(camera, x, y, width, height)
     g = intersect_sphere(jnp.zeros_like(u), u, center=centre, radius=1.0)
     return u, g.normal, g.mask

@@ -108,8 +108,7 @@ def probe_operator(samples: ProbeSamples, size: int, interpolation: str = "bilin
     rasterises). A source smaller than a texel (a sun) is then one texel of the right
     power; under the bilinear model the fit must raise the 2 x 2 texels around it into a
     peak as bright as the pixels that see the sun, and the broad peak holds too much
-    power (measured on a Mitsuba photo of rooitou_park, 256^2 photo, face 16: diffuse
-    re-render angular error 1.33 degrees bilinear, 0.41 area).
+    power (the benchmark scripts/bench_fit_mitsuba.py compares the two).
     """
     size = int(size)
     p = size + 2

@@ -146,9 +146,8 @@ def misfit_prior_weight(
 
     For when the model cannot reach the noise level (``chi^2 / N > 1`` at every weight: a
     sun finer than a texel, a ball that is not ideal). GCV is no help there: with many more
-    rows than texels its curve is flat to 0.5 % over nine decades and its minimum arbitrary
-    (measured on a Mitsuba photo of rooitou_park: it chose lam = 58, which smeared the sun
-    to 46 % of its power). This rule keeps every weight the data cannot tell apart from
+    rows than texels its curve can be nearly flat over many decades and its minimum
+    arbitrary (a weight that smears a sun). This rule keeps every weight the data cannot tell apart from
     the best fit, and no more: a sun's few pixels, each many sigma from a smeared sun,
     stop the weight before it smears. ``chi^2`` at ``points`` log-spaced weights from the
     linearised problem (sparse LU, no traces), interpolated in ``log lam``.
@@ -211,7 +210,14 @@ def discrepancy_search(run, x_init, lam_range, max_solves, *, target_factor: flo
         err = pts[-1][1] - target
         if not rec["finite"] or abs(err) < tol:
             break
-        if len(pts) == 1:
+        below = [p for p in pts if p[1] < target]
+        above = [p for p in pts if p[1] > target]
+        if below and above:
+            # A bracket: interpolate log chi^2 linearly in log lam between its ends.
+            (l0, c0), (l1, c1) = max(below), min(above)
+            t = (target - c0) / (c1 - c0) if c1 != c0 else 0.5
+            new = l0 + min(max(t, 0.1), 0.9) * (l1 - l0)
+        elif len(pts) == 1:
             new = log_lam - 1.5 * err
         else:
             (l0, c0), (l1, c1) = sorted(pts[-2:])

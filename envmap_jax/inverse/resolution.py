@@ -68,7 +68,7 @@ def glossy_face_size(
     ``x* K_1(x*) = attenuation`` (``x* = 3.21`` for 0.1): ``S = 0.80 / alpha``, i.e. a
     texel pitch of ``1.96 alpha``, about the lobe's median half-angle
     ``2 atan(alpha)`` (:func:`lobe_median_angle`) -- the texel is about half the lobe's
-    angular width. Measured faces: r = 0.1 -> 64, 0.2 -> 16, 0.3 -> 8, 0.4 -> 4.
+    angular width. The rule gives faces r = 0.1 -> 64, 0.2 -> 16, 0.3 -> 8, 0.4 -> 4.
     """
     r = check_roughness(roughness)
     if not (0.0 < attenuation < 1.0):

@@ -224,13 +224,11 @@ def fit_roughness(
     non-negative solve, 0.43), so that case is refused unless ``positive``. The estimate
     errs high by what the noise cannot rule out.
 
-    Measured (64^2 photos, fov 20, face 16, model_error 0.02, defaults): our model
-    rendered from potsdamer_platz at r = 0.4 -> 0.446; Mitsuba roughconductor photos:
-    potsdamer_platz r = 0.3 -> 0.295, 0.4 -> 0.436, st_fagans_interior 0.4 -> 0.389; but
-    r = 0.5 -> 0.69: for wide lobes the rise is shallow and face 16 deconvolves too
-    easily. Use it for r ~0.25-0.45 (faces several times :func:`glossy_face_size` of
-    ``r_true``; the operator accurate to well under ``model_error``: ``lobe_samples *
-    spp^2 = 128`` samples per pixel, ~1 %).
+    For wide lobes (r above about 0.45) the rise is shallow and face 16 deconvolves too
+    easily: use it for r ~0.25-0.45 (faces several times
+    :func:`~.resolution.glossy_face_size` of ``r_true``; the operator accurate to well
+    under ``model_error``: ``lobe_samples * spp^2 = 128`` samples per pixel; the accuracy
+    against Mitsuba renders is in tests/test_glossy.py).
 
     ``photo``: a :class:`~.photo.Photo` or a linear (H, W, 3) array (HDR); ``view`` its
     :class:`~.model.ProbeView`; ``ball``: the Fresnel and tint (its roughness is
