@@ -204,8 +204,8 @@ def test_fit_command_with_two_views(tmp_path):
     analytic procedural sky, the second at 0.6 the exposure), the second's rotation
     given in the file: the exposure is estimated, one residual image per view, and the
     report gives both. (The rotation search itself: tests/test_multiview.py.)"""
-    from envmap_jax.inverse.evaluate import analytic_probe_photo
-    from envmap_jax.inverse.multiview import rotation_angle_deg
+    from envmap_jax.testing import analytic_probe_photo
+    from envmap_jax.inverse import rotation_angle_deg
     from envmap_jax.io import write_image
     from envmap_jax.maps.procedural import DiscLight, ProceduralSky, default_sky
     from envmap_jax.maps.sphere import rotation_matrix
@@ -304,12 +304,16 @@ def test_memory_limit_is_overridable(capsys, sky, tmp_path, monkeypatch):
     assert rc == 2 and "limit 1" in err[0], err
 
 
-def test_absurd_header_refused_before_reading(capsys, tmp_path):
-    """A Radiance header claiming 10^5 x 10^5 pixels (40 GB of float RGB) and no data."""
+def test_absurd_header_refused_before_reading(capsys, tmp_path, monkeypatch):
+    """A Radiance header claiming 3000 x 3000 pixels over a few bytes of data: refused
+    from the header by the memory limit (here lowered to 64 MiB), not read."""
+    monkeypatch.setenv("ENVMAP_JAX_MAX_MEMORY", "64M")
     bad = tmp_path / "huge.hdr"
-    bad.write_bytes(b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 100000 +X 100000\n\x02\x02\x00\x10")
-    rc, _, err = cli(capsys, "info", bad)
-    assert rc == 2 and len(err) == 1 and ("memory limit" in err[0] or "corrupt" in err[0]), err
+    bad.write_bytes(b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 3000 +X 3000\n\x02\x02\x00\x10")
+    for args in (["info", bad], ["convert", bad, tmp_path / "o.exr", "--to", "cube"]):
+        rc, _, err = cli(capsys, *args)
+        assert rc == 2 and len(err) == 1 and "memory limit of 64 MiB" in err[0], err
+    assert leftovers(tmp_path, [bad]) == []
 
 
 def test_one_output_never_replaces_another(capsys, sky, photo, tmp_path, monkeypatch):

@@ -127,8 +127,12 @@ def _signals_as_exceptions():
         yield
         return
 
+    raised = []
+
     def handler(signum, frame):
-        raise _Terminated(signum)
+        if not raised:  # once: a second signal must not interrupt the cleanup of the first
+            raised.append(signum)
+            raise _Terminated(signum)
 
     old = {}
     for name in ("SIGTERM", "SIGHUP"):
