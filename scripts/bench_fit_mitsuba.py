@@ -43,6 +43,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+# The face by fit_probe's own choice (size="auto"); True: the old fixed rule of 8 ball
+# pixels per texel (choose_cube_size), for comparison (--fixed-face).
+FIXED_FACE = False
 DATA = ROOT.parent / "shared" / "data" / "envmaps" / "polyhaven_1k"
 MAPS = ("rooitou_park", "st_fagans_interior", "potsdamer_platz")
 FOV, FILL = 20.0, 0.85
@@ -167,8 +170,11 @@ def main(argv=None):
     ap.add_argument("--out", default=str(ROOT / "notebooks" / "results"))
     ap.add_argument("--maps", default=",".join(MAPS))
     ap.add_argument("--kinds", default="chrome-hdr,chrome-ldr", help="of chrome-hdr, mirror-hdr, chrome-ldr")
+    ap.add_argument("--fixed-face", action="store_true", help="face by the old rule (8 ball pixels per texel)")
     ap.add_argument("--loss", default="auto", help="fit_probe loss (auto = l2 for one view; huber treats a sun as an outlier)")
     args = ap.parse_args(argv)
+    global FIXED_FACE
+    FIXED_FACE = bool(args.fixed_face)
     from envmap_jax import testing as E
 
     try:

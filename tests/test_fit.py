@@ -11,8 +11,6 @@ from envmap_jax.maps.cubemap import texel_directions
 from envmap_jax.lighting.irradiance import irradiance
 from envmap_jax.maps.procedural import procedural_sky
 from envmap_jax import inverse as F
-from envmap_jax.inverse import problem as P
-from envmap_jax.inverse import solve as S
 from envmap_jax.inverse import ProbeView, SphereCircle, ball_samples, parse_ball, render_samples
 from envmap_jax.inverse.photo import Photo
 

@@ -157,3 +157,30 @@ def test_fit_mitsuba_ldr_photo_auto_detection():
     print(VARIANT, m)
     assert m["spheres"]["diffuse"]["angular_deg"] < 6.0  # measured 4.0 (clipped lamps: lower bounds only)
     assert m["spheres"]["diffuse"]["si_rmse"] < 0.25  # measured 0.13 (power 0.44: what the clipping hides)
+
+
+@pytest.mark.slow
+def test_fit_mitsuba_defaults_choose_face_and_prior_weight_from_the_data():
+    """A Mitsuba-rendered mirror ball (128^2 photo of potsdamer_platz, outline given),
+    every choice left to fit_probe's defaults: the face coarse to fine by GCV (the old
+    fixed rule of 8 pixels per texel gave face 8), the prior weight by the discrepancy
+    principle with the model error estimated from the least-smoothed fit. Scored at the
+    face chosen, over the texels the photo determines, against the map rasterised there."""
+    import jax.numpy as jnp
+
+    from envmap_jax.inverse import fit_probe, photo_from_array
+    from envmap_jax.maps.convert import to_cube
+    from envmap_jax.maps.latlong import LatLong
+
+    truth = _truth("potsdamer_platz", 128)
+    hdr, circle = E.mitsuba_probe_photo(truth, "mirror", 128, FOV, FILL, 32)
+    fit = fit_probe(photo_from_array(hdr.astype(np.float32), hdr=True), sphere=circle, fov=FOV, ball="mirror")
+    rep = fit.report
+    ref = np.asarray(to_cube(LatLong(jnp.asarray(truth, jnp.float32)), fit.map.size).faces, np.float64)
+    est = np.asarray(fit.map.faces, np.float64)
+    obs = E.observed_texels(np.asarray(fit.uncertainty.faces), est)
+    rel = np.median(np.abs(est - ref)[obs] / np.maximum(ref[obs], 1e-6))
+    print(VARIANT, "face", fit.map.size, "levels", rep.face.levels, "prior weight", rep.prior_weight, "median", rel)
+    assert [lv.size for lv in rep.face.levels][-1] >= fit.map.size >= 16  # measured: levels 8, 16, 32 -> 32
+    assert rel < 0.05  # measured 0.0135 (the issue's target: 5 %)
+    assert not rep.prior_weight.at_floor  # measured 204 (model-error discrepancy)

@@ -191,6 +191,14 @@ def fit_map(
             raise ValueError(f"prior_weight must be a number, 'auto', 'discrepancy', 'gcv' or 'misfit'; got {prior_weight!r}")
         if prior_weight in ("gcv", "misfit"):
             x_fit, rec = (x_init, history[-1]) if history else run(min(max(1e-2, lam_range[0]), lam_range[1]), x_init)
+            lin = linearize_problem(prob, np.asarray(x_fit), cfg.loss, cfg.delta)
+            if prior_weight == "gcv":
+                lam_sel, gcv = gcv_prior_weight(lin, lam_range)
+                rule = "GCV"
+            else:
+                lam_sel, gcv = misfit_prior_weight(lin, lam_range)
+                rule = "discrepancy with the misfit as noise"
+            x_fit, rec = run(lam_sel, x_fit)
         elif prior_weight == "discrepancy":
             x_fit, rec = discrepancy_search(run, x_init, lam_range, max_solves)
             rule = "discrepancy principle chi2 = N"
