@@ -2,10 +2,12 @@
 
     envmap-jax info FILE [--json]
     envmap-jax convert IN OUT --to {latlong,cube,faces,cross-h,cross-v,strip,angular,mirrorball}
-               [--size N] [--convention NAME] [--from-convention NAME] [--rotate YAW,PITCH,ROLL]
+               [--from LAYOUT [--sphere CX,CY,R|auto]] [--size N] [--convention NAME]
+               [--from-convention NAME] [--rotate YAW,PITCH,ROLL] [--nonfinite error|replace]
     envmap-jax render ENV OUT --object {sphere,MESH_FILE} --material SPEC [--size W,H] [--spp N]
                [--eye X,Y,Z] [--target X,Y,Z] [--up X,Y,Z] [--fov DEG | --orthographic]
     envmap-jax irradiance ENV OUT [--method {auto,sh,exact}] [--order L] [--size N] [--sh-json F]
+               [--convention NAME] [--nonfinite error|replace]
     envmap-jax fit PHOTO [PHOTO ...] --out ENV [--size N|auto] [--sphere CX,CY,R|auto]
                [--fov DEG | --orthographic] [--ball SPEC] [--report F]
                [--roughness R|fit] [--model cube|sh] [--sh-order L|auto] [--lights K|auto]
