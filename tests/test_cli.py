@@ -596,3 +596,10 @@ def test_irradiance_convention_reads_the_map_as_convert_does(capsys, sky, tmp_pa
     assert np.abs(c - a).max() > 0.05 * np.abs(a).max()  # the convention matters for this sky
     rc, _, err = cli(capsys, "irradiance", sky, "d.exr", "--convention", "unity")
     assert rc == 2 and "unity" in err[0] and not os.path.exists("d.exr"), err
+
+
+def test_demo_out_must_be_a_folder(capsys, sky, tmp_path):
+    for out in (sky, tmp_path / "nodir" / "demo"):
+        rc, _, err = cli(capsys, "demo", "--out", out)
+        assert rc == 2 and len(err) == 1 and "--out" in err[0], err
+    assert leftovers(tmp_path, [sky]) == []

@@ -237,6 +237,11 @@ def cmd_irradiance(args) -> int:
 def cmd_demo(args) -> int:
     from ..demo import run_demo
 
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise UsageError(f"--out {args.out!r} is a file, not a folder")
+    parent = os.path.dirname(os.path.abspath(args.out))
+    if not os.path.isdir(parent) or not os.access(parent, os.W_OK | os.X_OK):
+        raise UsageError(f"--out {args.out!r}: the folder {parent!r} does not exist or is not writable")
     run_demo(args.out)
     return 0
 

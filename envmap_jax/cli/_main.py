@@ -49,6 +49,10 @@ from ._fit import add_fit_parser
 _OPTION_FOR_KEYWORD = {"nonfinite": "nonfinite", "layout": "from_layout"}
 
 
+_OUT_OF_MEMORY = ("out of memory; lower the sizes, or $ENVMAP_JAX_MAX_MEMORY so that such requests are "
+                  "refused up front")
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with usage errors as one line (not the usage block) and status 2."""
 
@@ -193,12 +197,18 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 128 + int(signum)
     except MemoryError:
-        print(f"envmap-jax {args.command}: error: out of memory; lower the sizes, or "
-              "$ENVMAP_JAX_MAX_MEMORY so that such requests are refused up front", file=sys.stderr)
+        print(f"envmap-jax {args.command}: error: {_OUT_OF_MEMORY}", file=sys.stderr)
+        return 2
+    except OSError as e:  # the system refused (disk full, permissions, a file in the way)
+        where = f": {e.filename}" if getattr(e, "filename", None) else ""
+        print(f"envmap-jax {args.command}: error: {e.strerror or e}{where}", file=sys.stderr)
         return 2
     except Exception as e:  # noqa: BLE001 - one line, not a JAX traceback, for the user
         if os.environ.get("ENVMAP_JAX_DEBUG"):
             raise
+        if "RESOURCE_EXHAUSTED" in str(e):  # XLA's allocation failure
+            print(f"envmap-jax {args.command}: error: {_OUT_OF_MEMORY}", file=sys.stderr)
+            return 2
         msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
         print(f"envmap-jax {args.command}: internal error ({type(e).__name__}: {msg}); "
               "set ENVMAP_JAX_DEBUG=1 for the traceback", file=sys.stderr)
