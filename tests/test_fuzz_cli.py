@@ -14,6 +14,7 @@ import subprocess
 import sys
 
 import numpy as np
+import OpenImageIO as oiio
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
@@ -24,7 +25,8 @@ from envmap_jax.io import write_envmap, write_image
 FUZZ = settings(max_examples=100, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 
-INPUTS = ["sky.exr"] * 6 + ["flat.png", "missing.exr", "folder", "notes.txt", "o_{face}.exr"]
+INPUTS = ["sky.exr"] * 6 + ["flat.png", "missing.exr", "folder", "notes.txt", "o_{face}.exr", "nan.exr", "grey.exr",
+                            "ball.exr"]
 OUTPUTS = ["out.exr"] * 4 + ["out.png", "sky.exr", "folder", "nodir/out.exr", "out.txt", "o_{face}.exr", "out.json"]
 BAD = ["0", "-1", "nan", "inf", "-inf", "1e400", "abc", "", "1,2", "nan,0,0", "100000", "2x2", "sky.exr", "-3,0,1e9"]
 # Values that make sense for each option (drawn 3 times in 4), so that runs get past
@@ -55,6 +57,14 @@ def workdir(tmp_path_factory):
     write_image(d / "flat.png", np.full((24, 24, 3), 0.3, np.float32))  # no ball in it: fit fails fast
     (d / "folder").mkdir()
     (d / "notes.txt").write_text("not an image")
+    write_image(d / "grey.exr", np.full((8, 16, 1), 0.5, np.float32))  # a warning on read
+    write_envmap(d / "ball.exr", E.to_mirrorball(E.procedural_sky(8, "latlong"), 16))  # square: needs --from
+    nan = np.ones((8, 16, 3), np.float32)
+    nan[2, 3] = np.nan
+    out = oiio.ImageOutput.create(str(d / "nan.exr"))  # write_image refuses NaN: OpenImageIO directly
+    out.open(str(d / "nan.exr"), oiio.ImageSpec(16, 8, 3, "float"))
+    out.write_image(nan)
+    out.close()
     return d
 
 
