@@ -98,6 +98,12 @@ def main() -> int:
     rows.append(_check("cube bilinear: zero vectors (map, dirs)", lambda c, d: E.lookup(c, d), (cube, zero), (0, 1)))
     rows.append(_check("lat-long: poles + seam (map, dirs)", lambda e, d: E.lookup(e, d), (ll, ps), (0, 1)))
     rows.append(_check("lat-long: zero vectors (map, dirs)", lambda e, d: E.lookup(e, d), (ll, zero), (0, 1)))
+    # lengths 1e-30 (exact gradient, ~1e30) and float32 denormals (flushed to zero by XLA's CPU)
+    tiny = jnp.asarray(np.array([[0.31, -0.47, 0.83], [0.9, 0.2, -0.35], [0, 1, 0]]) * 1e-30, jnp.float32)
+    denormal = jnp.asarray(np.array([[1.0, 0, 0], [0, -1.0, 0], [0.3, 0.3, 0.3]]) * 1e-40, jnp.float32)
+    for nm, env in (("cube", cube), ("lat-long", ll)):
+        rows.append(_check(f"{nm} bilinear: |d| = 1e-30 (map, dirs)", lambda e, d: E.lookup(e, d), (env, tiny), (0, 1)))
+        rows.append(_check(f"{nm} bilinear: denormal directions (map, dirs)", lambda e, d: E.lookup(e, d), (env, denormal), (0, 1)))
     mb = E.to_mirrorball(ll, 2 * size)
     rim = jnp.asarray([[0, 0, -1.0], [1e-4, 0, -1.0], [0.0, 1e-6, -1.0], [0, 0, 1.0]], jnp.float32)
     rows.append(_check("mirror-ball map: rim r = -Z (map, dirs)", lambda e, d: E.lookup(e, d), (mb, rim), (0, 1)))

@@ -182,9 +182,24 @@ def _as(kind, field, n):
 
 
 def _energy(env):
+    """Sum of texel values times their exact solid angles (float64)."""
     if isinstance(env, CubeMap):
         return np.einsum("fij,fijc->c", np.asarray(cube_omega(env.size), np.float64), np.asarray(env.faces, np.float64))
     return np.einsum("ij,ijc->c", np.asarray(ll_omega(env.height, env.width), np.float64), np.asarray(env.image, np.float64))
+
+
+def _interpolant_energy(env, fine=64):
+    """Integral of the map's bilinear interpolant (its lookup) over the sphere, in float64:
+    midpoint rule on a fine cube grid with exact sub-texel solid angles."""
+    from envmap_jax.maps.cubemap import solid_angles64, texel_grid64
+
+    d = texel_grid64(fine).reshape(-1, 3)
+    if isinstance(env, CubeMap):
+        faces = np.asarray(env.faces)
+        vals = np_cube_bilinear64(np_padded_faces64(faces), faces.shape[1], *np_face_st(d))
+    else:
+        vals = np_latlong_bilinear64(np.asarray(env.image, np.float64), d)
+    return np.einsum("t,tc->c", solid_angles64(fine).reshape(-1), vals)
 
 
 @FUZZ
@@ -200,10 +215,15 @@ def test_conversions_keep_energy(seed, src, dst, noisy):
         arr.reshape(-1, 3)[rng.integers(arr.size // 3)] = 1e3
         env = CubeMap(jnp.asarray(arr)) if src == "cube" else LatLong(jnp.asarray(arr))
     out = to_cube(env, 6) if dst == "cube" else to_latlong(env, 6)
-    e_in, e_out = _energy(env), _energy(out)
-    # Energy of the source's texels vs the area means of its bilinear interpolant: equal up
-    # to the interpolant's own quadrature (smooth: measured <= 7e-4; noisy + sun: <= 5.4e-3).
-    np.testing.assert_allclose(e_out, e_in, rtol=2e-2 if noisy else 5e-3)
+    # The conversion keeps the integral of the source's interpolant up to its sub-sample
+    # quadrature (measured <= 2.6e-3 with a one-texel sun of 1e3 on 8-texel maps, <= 2e-5
+    # on smooth ones).
+    np.testing.assert_allclose(_energy(out), _interpolant_energy(env), rtol=(1e-2 if noisy else 2e-4))
+    if not noisy:
+        # On smooth maps the interpolant's integral is the texel sum's (measured <= 7e-4).
+        # (Not with a sun: near a lat-long pole the lookup blends toward the row mean, so a
+        # sun in the first row of an 8-row map loses up to ~3 % of its texel-sum energy.)
+        np.testing.assert_allclose(_energy(out), _energy(env), rtol=5e-3)
 
 
 @FUZZ

@@ -109,3 +109,43 @@ def test_every_map_is_finite_for_zero_tiny_and_denormal_directions():
         assert np.all(np.isfinite(np.asarray(g))), name
         gm = jax.grad(lambda e: lookup(e, jnp.asarray(dirs)).sum())(env)
         assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(gm)), name
+
+
+def test_prepared_maps_look_up_like_the_plain_ones_in_value_and_gradient():
+    from envmap_jax.maps import pad_latlong, prepare
+
+    d = jnp.asarray(np.random.default_rng(2).normal(size=(64, 3)), jnp.float32).at[0].set(jnp.array([0.0, 1.0, 0.0]))
+    cot = jnp.asarray(np.random.default_rng(3).normal(size=(64, 3)), jnp.float32)
+    for env in (CubeMap(jnp.asarray(FACES)), LatLong(jnp.asarray(IMAGE))):
+        prepared = prepare(env)
+        assert type(prepared).__name__ == ("PaddedCube" if isinstance(env, CubeMap) else "PaddedLatLong")
+        np.testing.assert_allclose(np.asarray(lookup(prepared, d)), np.asarray(lookup(env, d)), rtol=1e-6)
+        g0 = jax.grad(lambda q: jnp.vdot(lookup(env, q), cot))(d)
+        g1 = jax.grad(lambda q: jnp.vdot(lookup(prepared, q), cot))(d)
+        np.testing.assert_allclose(np.asarray(g1), np.asarray(g0), rtol=1e-5, atol=1e-6)
+    ll = LatLong(jnp.asarray(IMAGE))
+    np.testing.assert_array_equal(np.asarray(pad_latlong(ll).image), IMAGE)
+    for filt in ("nearest", "bilinear"):
+        np.testing.assert_array_equal(np.asarray(lookup(pad_latlong(ll), d, filt)), np.asarray(lookup(ll, d, filt)))
+
+
+def test_lookups_and_conversions_make_no_host_transfers():
+    # GPU-ready hot paths (issue 15): once compiled, a lookup, its gradients and the
+    # conversions run on device data without any implicit host <-> device copy.
+    from envmap_jax.maps import to_cube, to_latlong, to_mirrorball
+
+    cube = CubeMap(jax.device_put(FACES))
+    ll = LatLong(jax.device_put(IMAGE))
+    d = jax.device_put(np.random.default_rng(5).normal(size=(50, 3)).astype(np.float32))
+    f = jax.jit(lambda e, q: lookup(e, q))
+    g = jax.jit(jax.grad(lambda e, q: lookup(e, q).sum(), argnums=(0, 1)))
+    convs = (lambda: to_cube(ll, 4).faces, lambda: to_latlong(cube, 4).image, lambda: to_mirrorball(ll, 6).image)
+    for e in (cube, ll):  # compile first (constants may be copied then)
+        f(e, d), g(e, d)
+    for c in convs:
+        c()
+    with jax.transfer_guard("disallow"):
+        for e in (cube, ll):
+            jax.block_until_ready((f(e, d), g(e, d)))
+        for c in convs:
+            jax.block_until_ready(c())

@@ -56,7 +56,13 @@ def _auto_supersample(src: EnvMap, target_spacing: float) -> int:
 
 
 def _rotation_or_identity(rotation):
-    return jnp.eye(3, dtype=jnp.float32) if rotation is None else jnp.asarray(rotation, jnp.float32)
+    """None stays None (the identity is made inside the jit: no host-to-device transfer)."""
+    return None if rotation is None else jnp.asarray(rotation, jnp.float32)
+
+
+def _rotate_back(rotation, d):
+    """``R^T d``, or ``d`` for no rotation."""
+    return d if rotation is None else rotate(rotation.T, d)
 
 
 def prepare(env: EnvMap) -> EnvMap:
@@ -104,7 +110,7 @@ def _to_cube_jit(env, rotation, size, k):
         # matter, exact to O(1/fine^2)).
         w = (1.0 + sc * sc + tc * tc) ** -1.5
         d = _cube._face_point(face, sc, tc, jnp)
-        return _block_mean(lookup(src, rotate(rotation.T, d)), w, k)
+        return _block_mean(lookup(src, _rotate_back(rotation, d)), w, k)
 
     keys = jnp.stack([jnp.repeat(jnp.arange(6), nb), jnp.tile(jnp.arange(nb), 6)], axis=-1)
     out = jax.lax.map(block, keys)  # (6 nb, rb, S, C)
@@ -125,7 +131,7 @@ def _to_latlong_jit(env, rotation, height, width, k):
         # a lat-long texel's solid angle is exactly proportional to sin(theta) at its
         # centre; rows past the last (v > 1, cut below) get |sin| so no mean divides by 0
         w = jnp.abs(jnp.sin(jnp.pi * vv))
-        return _block_mean(lookup(src, rotate(rotation.T, d)), w, k)
+        return _block_mean(lookup(src, _rotate_back(rotation, d)), w, k)
 
     out = jax.lax.map(block, jnp.arange(nb))  # (nb, rb, W, C)
     return out.reshape(nb * rb, width, -1)[:height]
@@ -193,7 +199,7 @@ def _to_probe_jit(env, rotation, size, kind, k):
         bb, aa = jnp.meshgrid(1.0 - (row + 0.5) / fine * 2.0, a, indexing="ij")
         w = _probe_weight_ab(kind, aa, bb, jnp, 2.0 / fine)
         d = _probe.mirrorball_ab_to_dir(aa, bb) if kind == "mirrorball" else _probe.angular_ab_to_dir(aa, bb)
-        return _block_mean(lookup(src, rotate(rotation.T, d)), w, k)
+        return _block_mean(lookup(src, _rotate_back(rotation, d)), w, k)
 
     out = jax.lax.map(block, jnp.arange(nb))
     return out.reshape(nb * rb, size, -1)[:size]

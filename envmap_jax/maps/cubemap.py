@@ -153,6 +153,11 @@ def _texel_grid_np(size: int) -> np.ndarray:
     return p / np.linalg.norm(p, axis=-1, keepdims=True)
 
 
+def texel_grid64(size: int) -> np.ndarray:
+    """float64 unit directions of all texel centres, (6, S, S, 3) (cached; read-only use)."""
+    return _texel_grid_np(size)
+
+
 def texel_directions(size: int, dtype=jnp.float32) -> Float[Array, "6 S S 3"]:
     """Unit directions through the texel centres of a cube map of face size ``size``."""
     return jnp.asarray(_texel_grid_np(size), dtype=dtype)
@@ -171,6 +176,16 @@ def _solid_angles_np(size: int) -> np.ndarray:
     # area element A(x, y) = atan(xy / sqrt(x^2 + y^2 + 1)).
     w = _area_element(x1, y1) - _area_element(x0, y1) - _area_element(x1, y0) + _area_element(x0, y0)
     return np.broadcast_to(w, (6, size, size)).copy()
+
+
+def solid_angles64(size: int) -> np.ndarray:
+    """float64 exact solid angles of all texels, (6, S, S) (cached; read-only use)."""
+    return _solid_angles_np(size)
+
+
+face_select = _face_select  # (face, sc, tc, ma) for components, numpy or jax (``xp``)
+face_point = _face_point  # point on the cube for (face, sc, tc), numpy or jax (``xp``)
+area_element = _area_element  # atan(xy / sqrt(x^2 + y^2 + 1)): solid angle of [0,x]x[0,y] on z = 1
 
 
 def texel_solid_angles(size: int, dtype=jnp.float32) -> Float[Array, "6 S S"]:

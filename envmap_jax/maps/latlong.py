@@ -90,6 +90,11 @@ def _texel_grid_np(height: int, width: int) -> np.ndarray:
     return uv_to_dir(uu, vv, xp=np)
 
 
+def texel_grid64(height: int, width: int) -> np.ndarray:
+    """float64 unit directions of the texel centres, (H, W, 3) (cached; read-only use)."""
+    return _texel_grid_np(height, width)
+
+
 def texel_directions(height: int, width: int | None = None, dtype=jnp.float32) -> Float[Array, "H W 3"]:
     """Unit directions of texel centres of an H x W lat-long map (W defaults to 2H)."""
     width = 2 * height if width is None else width
@@ -101,6 +106,11 @@ def _solid_angles_np(height: int, width: int) -> np.ndarray:
     c = np.cos(np.pi * np.arange(height + 1) / height)
     row = (c[:-1] - c[1:]) * (2.0 * np.pi / width)
     return np.broadcast_to(row[:, None], (height, width)).copy()
+
+
+def solid_angles64(height: int, width: int) -> np.ndarray:
+    """float64 exact solid angles of the texels, (H, W) (cached; read-only use)."""
+    return _solid_angles_np(height, width)
 
 
 def texel_solid_angles(height: int, width: int | None = None, dtype=jnp.float32) -> Float[Array, "H W"]:
@@ -149,6 +159,26 @@ def _with_pole_gradient_jvp(primals, tangents):
     north = (y > 0)[..., None]
     slope = d_dirs[..., 0:1] * jnp.where(north, gx[0], gx[1]) + d_dirs[..., 2:3] * jnp.where(north, gz[0], gz[1])
     return out, d_out + slope * inv_y
+
+
+def downsample_latlong(env: LatLong, factor: int) -> LatLong:
+    """Exact area-weighted ``factor x factor`` reduction: each parent texel is the
+    solid-angle-weighted mean of its children (rows weighted by ``cos theta_i -
+    cos theta_{i+1}``), so the integral of L over the sphere is kept exactly (up to
+    rounding). A cheap first step for very large maps (8k panoramas) before irradiance
+    or prefiltering; H and W must be multiples of ``factor``.
+    """
+    img = env.image
+    h, w, c = img.shape
+    if factor < 1 or h % factor or w % factor:
+        raise ValueError(f"cannot reduce a {w}x{h} lat-long map by {factor}: both sides must be multiples of it")
+    if factor == 1:
+        return env
+    edges = jnp.cos(jnp.pi * jnp.arange(h + 1, dtype=jnp.float32) / h)
+    wr = (edges[:-1] - edges[1:]).astype(img.dtype)  # (H,): row solid angle / (2 pi / W)
+    num = (img * wr[:, None, None]).reshape(h // factor, factor, w // factor, factor, c).sum(axis=(1, 3))
+    den = wr.reshape(h // factor, factor).sum(axis=1) * factor
+    return LatLong(num / den[:, None, None])
 
 
 class PaddedLatLong(eqx.Module):
