@@ -128,10 +128,14 @@ def bench_map(name, env, img, normals_np, quick):
     fit_choice = time.perf_counter() - t0
     d = model.describe()
     k, order, grid = d["num_texel_lights"], d["order"], d["grid_face_size"]
-    fn = jax.jit(lambda im: lt.fit_irradiance_model(type(env)(im), k, max(order, 0), None, grid)(normals))
+    # The structure chosen outside jit (texel lights, grid, or the split's clusters) is reused under jit.
+    fn = jax.jit(lambda im: lt.fit_irradiance_model(type(env)(im), k, max(order, 0), None, grid,
+                                                     clusters=model.clusters)(normals))
+    label = (f"split {model.num_lights} disc lights L={order}" if model.clusters is not None
+             else f"{d['family']} K={k} " + (f"grid={grid}" if grid else f"L={order}"))
     add(
         "auto",
-        f"{d['family']} K={k} " + (f"grid={grid}" if grid else f"L={order}"),
+        label,
         fn,
         _data(env),
         extra={"choice_s": fit_choice, "est_mean": d["est_mean"], "est_max": d["est_max"], "cost_model_ratio": d["cost_ratio_vs_sh2"], "status": d["status"]},

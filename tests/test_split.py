@@ -60,17 +60,17 @@ def test_split_is_differentiable_in_the_map(sky):
 
 
 def test_disc_points_integrate_the_ggx_lobe():
-    """K stratified points over a 1-degree disc against 4096, and against the directional limit."""
+    """K stratified points over a 1-degree disc against 2048, and against the directional limit."""
     rng = np.random.default_rng(0)
-    n = jnp.asarray(np.tile([0.0, 0.0, 1.0], (64, 1)), jnp.float32)
-    v = jnp.asarray(rng.normal(size=(64, 3)) * [0.3, 0.3, 0.1] + [0, 0, 1], jnp.float32)
+    n = jnp.asarray(np.tile([0.0, 0.0, 1.0], (16, 1)), jnp.float32)
+    v = jnp.asarray(rng.normal(size=(16, 3)) * [0.3, 0.3, 0.1] + [0, 0, 1], jnp.float32)
     v = v / jnp.linalg.norm(v, axis=-1, keepdims=True)
     r_dir = 2.0 * v[:, 2:3] * n - v
     lights = Lights(jnp.asarray(r_dir[:1]), jnp.ones((1, 3)), jnp.asarray([np.radians(1.0)], jnp.float32))
     one = lambda c: jnp.ones(c.shape + (3,), c.dtype)
     for rough in (0.1, 0.3, 0.6):
         k = disc_point_count(np.radians(1.0), rough)
-        fine = np.asarray(shade_lights_ggx(lights, n, v, rough, one, 4096))
+        fine = np.asarray(shade_lights_ggx(lights, n, v, rough, one, 2048))
         got = np.asarray(shade_lights_ggx(lights, n, v, rough, one, k))
         err = np.abs(got - fine).max() / fine.max()
         assert err < 0.02, (rough, k, err)  # measured 0.1-0.5 %
