@@ -352,12 +352,16 @@ def _warn(found: list, text: str) -> None:
 
 
 def _prior_weight_choice(value, rule, curve, config: FitConfig, found: list) -> PriorWeightChoice:
-    at_floor = value is not None and not isinstance(config.prior_weight, (int, float)) and \
-        value <= 1.001 * float(config.prior_range[0])
+    searched = value is not None and not isinstance(config.prior_weight, (int, float))
+    at_floor = searched and value <= 1.001 * float(config.prior_range[0])
+    at_ceiling = searched and value >= 0.999 * float(config.prior_range[1])
     if at_floor:
         _warn(found, f"the prior weight sits at the search's lower bound ({value:.3g}): the data do not fix it "
-                        f"({rule}); the map may hold noise")
-    return PriorWeightChoice(value, rule, at_floor, curve)
+                     f"({rule}); the map may hold noise")
+    if at_ceiling:
+        _warn(found, f"the prior weight sits at the search's upper bound ({value:.3g}): the data do not fix it "
+                     f"({rule}); the map may be smoother than the photo")
+    return PriorWeightChoice(value, rule, at_floor, curve, at_ceiling)
 
 
 def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float | None = None,

@@ -55,16 +55,17 @@ class FaceChoice:
 @dataclasses.dataclass(frozen=True)
 class PriorWeightChoice:
     """The prior weight (None for the parametric model), the rule, whether it sits at the
-    search's lower bound (a warning: the data could not fix it), and the curve it was
-    read from (rule-specific, JSON-ready)."""
+    search's lower or upper bound (each a warning: the data could not fix it), and the
+    curve it was read from (rule-specific, JSON-ready)."""
 
     value: float | None
     rule: str
     at_floor: bool = False
     curve: Any = None
+    at_ceiling: bool = False
 
     def to_dict(self) -> dict:
-        out = {"value": self.value, "rule": self.rule, "at_floor": self.at_floor}
+        out = {"value": self.value, "rule": self.rule, "at_floor": self.at_floor, "at_ceiling": self.at_ceiling}
         if self.curve is not None:
             out["curve"] = _jsonable(self.curve.to_dict() if hasattr(self.curve, "to_dict") else self.curve)
         return out
