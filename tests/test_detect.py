@@ -177,9 +177,9 @@ def test_mitsuba_perspective_ball_off_axis_outline_is_an_ellipse():
     assert abs(d.mean()) < 0.6
     from skimage.measure import CircleModel
 
-    circ = CircleModel()
-    circ.estimate(truth)
-    res = np.hypot(truth[:, 0] - circ.params[0], truth[:, 1] - circ.params[1]) - circ.params[2]
+    circ = CircleModel.from_estimate(truth)  # the best circle through the true outline
+    (ccx, ccy), cr = circ.center, circ.radius
+    res = np.hypot(truth[:, 0] - ccx, truth[:, 1] - ccy) - cr
     assert np.abs(res).max() > 0.9  # the truth is no circle: the test can tell
     # the ellipse's axes follow the truth's (a along the direction away from the image centre)
     assert det.ellipse.a - det.ellipse.b > 0.8  # truth: 31.95 - 29.97 = 1.98 px

@@ -214,6 +214,7 @@ def test_camera_from_exif_full_frame_only():
 
 
 @pytest.mark.data
+@pytest.mark.slow
 def test_load_photo_camera_choice_on_shared_photos(shared_data):
     from envmap_jax.inverse.photo import load_photo
 

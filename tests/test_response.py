@@ -84,6 +84,7 @@ def test_no_overlap_is_a_clear_error():
 
 
 @pytest.mark.data
+@pytest.mark.slow
 def test_olapietka_brackets_response_and_merge():
     """raw1-3 (EXIF 1/10, 1/40, 1/160 s): with the response recovered from them, the EXIF
     times fit the pixels (the sRGB assumption made them look inconsistent); the camera's
