@@ -28,13 +28,9 @@ from envmap_jax.render import camera as cam  # noqa: E402
 from envmap_jax.render.render import render  # noqa: E402
 
 CI_CASES = [("procedural", "behind", 0.6), ("rooitou", "front", 0.3)]
-# rooitou at r = 0.1 with the sun in front / beside: mean 1.0 % but p99 12.9 % / 13.6 %, all
-# of it inside the sun's highlight (a few pixels at 64^2): the uniform disc of the sun's
-# second moment is not the shape of Mitsuba's bilinearly interpolated sun texel, which a
-# lobe of 0.7 degrees resolves. Known, not yet fixed: marked strict xfail.
-_SHAPE = pytest.mark.xfail(strict=True, reason="sun highlight shape at r = 0.1: disc vs bilinear texel (p99 ~13 %)")
-GRID = [pytest.param(s, p, r, marks=_SHAPE) if (s, r) == ("rooitou", 0.1) and p in ("front", "beside")
-        else (s, p, r) for s in ("procedural", "rooitou") for p in ss.SUN_PLACES for r in (0.1, 0.3, 0.6)]
+GRID = [(s, p, r) for s in ("procedural", "rooitou") for p in ss.SUN_PLACES for r in (0.1, 0.3, 0.6)]
+# Measured on the grid (mean / p99): procedural 0.32-0.68 % / 1.6-4.6 %; rooitou 0.35-0.82 % /
+# 1.2-6.2 % (worst: rooitou sun in front, r = 0.1, 0.81 % / 6.2 %).
 RESIDUAL_SAMPLES = 256
 
 

@@ -10,7 +10,7 @@ import pytest
 import envmap_jax.maps.procedural as pr
 from envmap_jax.lighting.lights import Lights, luminance
 from envmap_jax.lighting.quadrature import env_texels
-from envmap_jax.lighting.split import find_light_clusters, split_env, split_lights
+from envmap_jax.lighting.split import find_light_clusters, footprint_lights, split_env, split_lights
 from envmap_jax.lighting.split_specular import cap_points, disc_point_count, shade_lights_ggx
 
 
@@ -90,3 +90,16 @@ def test_lights_below_the_horizon_reflect_nothing():
     below = Lights(jnp.asarray([[0.0, 0.2, -0.98]]) / np.linalg.norm([0.0, 0.2, -0.98]), jnp.ones((1, 3)) * 1e5,
                    jnp.asarray([0.01]))
     assert float(jnp.max(shade_lights_ggx(below, n, v, 0.6, one, 16))) == 0.0
+
+
+def test_footprint_lights_carry_the_disc_power(sky):
+    clusters = find_light_clusters(sky)
+    split = split_lights(sky, clusters)
+    fp = footprint_lights(sky, clusters, per_axis=4)
+    assert fp.num_lights == 16 * int(clusters.texels.shape[0])
+    np.testing.assert_allclose(np.asarray(fp.intensities).sum(0), np.asarray(split.lights.intensities).sum(0),
+                               rtol=1e-5)
+    # Every point lies within two texels (5.6 deg here) of its light's direction.
+    d = np.asarray(split.lights.directions)[np.repeat(np.asarray(clusters.labels), 16)]
+    ang = np.degrees(np.arccos(np.clip(np.sum(np.asarray(fp.directions) * d, -1), -1, 1)))
+    assert ang.max() < 2 * 180.0 / 64 + max(np.degrees(np.asarray(split.lights.angular_radius)))

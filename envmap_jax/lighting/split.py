@@ -41,12 +41,13 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ..maps.cubemap import CubeMap
-from ..maps.latlong import LatLong
+from ..maps.latlong import LatLong, uv_to_dir
 from ..maps.sphere import safe_normalize
 from .lights import Lights, luminance
 from .quadrature import env_texels, map_layout, texel_angular_size, texel_geometry
 
-__all__ = ["LightClusters", "LightSplit", "find_light_clusters", "split_lights", "split_env", "select_clusters"]
+__all__ = ["LightClusters", "LightSplit", "find_light_clusters", "split_lights", "split_env", "select_clusters",
+           "footprint_lights"]
 
 DEFAULT_CONTRAST = 8.0
 DEFAULT_MAX_LIGHTS = 8
@@ -231,3 +232,47 @@ def select_clusters(clusters: LightClusters, keep) -> LightClusters:
     report = tuple(clusters.report) + (("clusters_returned_to_residual", int((~keep).sum())),)
     return LightClusters(jnp.asarray(np.asarray(clusters.texels)[sel], jnp.int32), jnp.asarray(lab[sel], jnp.int32),
                          clusters.threshold, int(keep.sum()), report)
+
+
+def _tent_offsets(per_axis: int) -> np.ndarray:
+    """Stratified samples of the tent density on [-1, 1] (inverse CDF at (k + 1/2) / n)."""
+    s = (np.arange(per_axis) + 0.5) / per_axis
+    return np.where(s < 0.5, -1.0 + np.sqrt(2.0 * s), 1.0 - np.sqrt(2.0 * (1.0 - s)))
+
+
+def footprint_lights(env: LatLong, clusters: LightClusters, per_axis: int = 4) -> Lights:
+    """The lights of ``clusters`` as directional point lights over their texels' footprints.
+
+    Each light texel's excess power (module doc) is spread over ``per_axis^2`` points at
+    stratified tent offsets in (u, v) around its centre: the footprint of the bilinear
+    reconstruction that lookups (and Mitsuba's envmap) give that texel. Where a glossy
+    lobe is narrower than a light, this keeps the light's true shape, which its disc does
+    not. Lat-long maps only; differentiable in the map (jit-able).
+    """
+    if not isinstance(env, LatLong):
+        raise TypeError("footprint lights need a LatLong map (the tent is in its (u, v))")
+    h, w, chans = env.image.shape
+    values = env.image.reshape(-1, chans)
+    dtype = values.dtype
+    idx = np.asarray(clusters.texels)
+    if idx.size == 0:
+        return Lights(jnp.zeros((0, 3), dtype), jnp.zeros((0, chans), dtype), jnp.zeros((0,), dtype))
+    _, omega_np = texel_geometry("latlong", (h, w))
+    rows, cols = idx // w, idx % w
+    off = _tent_offsets(int(per_axis))
+    oy, ox = np.meshgrid(off, off, indexing="ij")
+    u = (cols[:, None] + 0.5 + ox.reshape(1, -1)) / w
+    v = np.clip((rows[:, None] + 0.5 + oy.reshape(1, -1)) / h, 1e-6, 1.0 - 1e-6)
+    dirs = _ll_uv_to_dir(np.mod(u, 1.0), v)  # (M, S^2, 3)
+    v_t = values[jnp.asarray(idx)]
+    lum = luminance(v_t)
+    t = jnp.asarray(clusters.threshold, dtype)
+    frac = jnp.where(lum > t, 1.0 - t / jnp.where(lum > t, lum, 1.0), 0.0)
+    power = v_t * frac[:, None] * jnp.asarray(omega_np[idx], dtype)[:, None] / off.size**2
+    n = dirs.shape[0] * dirs.shape[1]
+    power = jnp.broadcast_to(power[:, None, :], (idx.size, off.size**2, chans)).reshape(n, chans)
+    return Lights(jnp.asarray(dirs.reshape(n, 3), dtype), power, jnp.zeros((n,), dtype))
+
+
+def _ll_uv_to_dir(u, v):
+    return uv_to_dir(u, v, xp=np)

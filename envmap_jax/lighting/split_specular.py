@@ -27,12 +27,22 @@ from jaxtyping import Array, Float
 
 from ..maps.convert import to_cube
 from ..maps.cubemap import CubeMap, CubeMip, mipmap
+from ..maps.latlong import LatLong
 from ..maps.sphere import dot, frame, safe_normalize
 from .lights import Lights
 from .specular import PrefilteredCube, lobe_width, prefilter_ggx_rotated
-from .split import DEFAULT_CONTRAST, DEFAULT_MAX_LIGHTS, LightSplit, find_light_clusters, select_clusters, split_lights
+from .split import (
+    DEFAULT_CONTRAST,
+    DEFAULT_MAX_LIGHTS,
+    LightSplit,
+    find_light_clusters,
+    footprint_lights,
+    select_clusters,
+    split_lights,
+)
 
 WIDE_DEG = 5.0
+FOOTPRINT_RATIO = 1.0
 
 __all__ = [
     "SplitSpecular",
@@ -167,10 +177,13 @@ class SplitSpecular(eqx.Module):
     roughness: float = eqx.field(static=True)
     num_points: tuple = eqx.field(static=True)
     num_samples: int = eqx.field(static=True)
+    shading_lights: Lights | None = None
 
     @property
     def lights(self) -> Lights:
-        return self.split.lights
+        """The lights as shaded: the split's discs, or their texel footprints where the
+        lobe resolves them (:func:`prefilter_split`)."""
+        return self.split.lights if self.shading_lights is None else self.shading_lights
 
     def describe(self) -> dict:
         out = {"roughness": self.roughness, "points_per_light": self.num_points,
@@ -245,4 +258,10 @@ def prefilter_split(
     radii = split.lights.angular_radius
     radii = np.full(split.num_lights, 0.01) if isinstance(radii, jax.core.Tracer) else np.asarray(radii)
     points = tuple(disc_point_count(float(a), roughness) for a in radii)
-    return SplitSpecular(split, mipmap(res), pref, roughness, points, nsamp)
+    shading = None
+    if isinstance(env, LatLong) and split.num_lights and np.max(radii) > FOOTPRINT_RATIO * lobe_width(roughness):
+        # The lobe is narrower than a light: shade the light's texel footprints (its true,
+        # bilinear shape), one directional point each, instead of a uniform disc.
+        shading = footprint_lights(env, clusters)
+        points = (1,) * shading.num_lights
+    return SplitSpecular(split, mipmap(res), pref, roughness, points, nsamp, shading)
