@@ -212,7 +212,15 @@ def estimate_photo_noise(code: np.ndarray, mask: np.ndarray | None = None, *, bi
     look for JPEG quantisation (None: look, and use it when the photo shows it).
     """
     c = np.asarray(code, np.float64)
-    read, gain, bins, bin_sigma = sensor_noise(c, mask)
+    # the sensor term from at most ~4 Mpx (a central window: plenty of flat pixels per bin)
+    h, w = c.shape[:2]
+    win = 2048
+    if h * w > win * win:
+        y0, x0 = max(0, (h - win) // 2), max(0, (w - win) // 2)
+        sub = (slice(y0, y0 + win), slice(x0, x0 + win))
+        read, gain, bins, bin_sigma = sensor_noise(c[sub], None if mask is None else np.asarray(mask)[sub])
+    else:
+        read, gain, bins, bin_sigma = sensor_noise(c, mask)
     var = read[None, None, :] ** 2 + gain[None, None, :] * c
     table = jpeg_table(c) if jpeg is not False else None
     quality = None
