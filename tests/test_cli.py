@@ -509,18 +509,16 @@ def test_nonfinite_map_suggests_an_option_that_exists(capsys, tmp_path, monkeypa
     assert rc == 2 and "envmap-jax convert" in err[0] and "nonfinite=" not in err[0], err
 
 
-@pytest.mark.slow
-def test_latin1_obj_renders(capsys, sky, tmp_path):
-    """An OBJ with a Latin-1 comment (trimesh needs charset_normalizer to read it)."""
+def test_latin1_obj_loads(tmp_path):
+    """An OBJ with a Latin-1 comment: trimesh needs charset_normalizer (a declared
+    dependency) to decode it; it failed with "No module named 'charset_normalizer'"."""
+    from envmap_jax.render.geometry import load_mesh
+
     obj = tmp_path / "tri.obj"
     obj.write_bytes("# modèle café\nv -1 -1 0\nv 1 -1 0\nv 0 1 0\nf 1 2 3\n".encode("latin-1"))
-    rc, _, err = cli(capsys, "render", sky, tmp_path / "tri.exr", "--object", obj, "--material", "diffuse:0.8",
-                     "--size", "8,8", "--spp", 1)
-    assert rc == 0, err
-    from envmap_jax.io import read_image
-
-    img = read_image(tmp_path / "tri.exr")[0]
-    assert img.shape == (8, 8, 3) and img[4, 4].max() > 0 and np.isfinite(img).all()
+    mesh = load_mesh(obj)
+    np.testing.assert_array_equal(np.asarray(mesh.vertices), [[-1, -1, 0], [1, -1, 0], [0, 1, 0]])
+    assert np.asarray(mesh.faces).tolist() == [[0, 1, 2]]
 
 
 @pytest.mark.slow
