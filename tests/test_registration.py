@@ -73,3 +73,29 @@ def test_registered_merge_of_moved_and_cropped_brackets():
     spot = inner & ((a - 0.3) ** 2 + (b - 0.4) ** 2 < 0.002)
     assert np.asarray(m.photo.clipped)[spot].mean() < 0.05
     assert np.median(est[spot] / truth[spot]) == pytest.approx(1.0, rel=0.1)  # measured 0.993
+
+
+@pytest.mark.data
+def test_hand_cropped_real_brackets_register_onto_one_circle():
+    """The olapietka crops rec1-3, two of them cropped again by hand (5 px off the top-left;
+    7 px off the bottom and 3 off the right, cutting the ball): each ball is found, the
+    crop's shift recovered, and the brackets merge as one view (no refusal)."""
+    from envmap_jax.inverse.photo import Photo, load_photo
+
+    from tests.conftest import data_path
+
+    rec = [load_photo(data_path("probes", "olapietka_multiexposure", f"rec{i}.jpg")) for i in (1, 2, 3)]
+
+    def crop(p, t, b, l, r):
+        h, w = p.height, p.width
+        return Photo(p.linear[t:h - b, l:w - r], p.sigma[t:h - b, l:w - r], p.clipped[t:h - b, l:w - r],
+                     p.exposure_time, p.hdr, p.source + " (cropped)")
+
+    whole = locate_brackets([np.asarray(p.linear) ** (1 / 2.2) for p in rec])
+    m = merge_exposures([rec[0], crop(rec[1], 5, 0, 5, 0), crop(rec[2], 0, 7, 0, 3)])
+    got = m.registration.circles
+    want = [whole.circles[0], (whole.circles[1][0] - 5, whole.circles[1][1] - 5, whole.circles[1][2]), whole.circles[2]]
+    for g, w in zip(got, want):
+        assert np.allclose(g, w, atol=1.5), (g, w)  # measured within 0.9 px (rec2), 0.4 px (rec3)
+    assert sum(m.registration.resampled) == 2 and "registered" in m.notes[0]
+    assert np.isfinite(np.asarray(m.photo.linear)).all()

@@ -274,14 +274,22 @@ def _nearest_peaks(pr: _Profiles, rho, tol: float):
     d = np.where(pr.peaks, np.abs(pr.radii[None, :] - rho[:, None]), np.inf)
     k = np.argmin(d, axis=1)
     dk = d[np.arange(len(k)), k]
-    return _subpixel(pr, k), np.isfinite(dk) & (dk <= tol)
+    return _subpixel(pr, k), np.isfinite(dk) & (dk <= tol) & _reaches(pr, rho)
 
 
 def _outermost_peaks(pr: _Profiles, rho: float, tol: float):
     """Per ray, the outermost peak within ``tol`` of ``rho``: (R,) radius and ok."""
     band = pr.peaks & (np.abs(pr.radii[None, :] - rho) <= tol)
     k = len(pr.radii) - 1 - np.argmax(band[:, ::-1], axis=1)
-    return _subpixel(pr, k), band.any(axis=1)
+    return _subpixel(pr, k), band.any(axis=1) & _reaches(pr, rho)
+
+
+def _reaches(pr: _Profiles, rho) -> np.ndarray:
+    """(R,) rays that are still inside the frame at radius ``rho``: on the others a crop
+    cut the ball before its rim, and the edge nearest ``rho`` is a reflection inside it."""
+    rho = np.broadcast_to(np.asarray(rho, np.float64), pr.phi.shape)
+    k = np.clip(np.searchsorted(pr.radii, rho), 0, len(pr.radii) - 1)
+    return pr.inside[np.arange(len(k)), k]
 
 
 def _fit_circle(pts: np.ndarray, iters: int = 10) -> tuple[float, float, float, np.ndarray]:
@@ -462,7 +470,7 @@ def _outline(sm: np.ndarray, grad, cx: float, cy: float, r: float, num_rays: int
             band = max(1.5, 0.005 * r)
             near = pr_w.peaks & (np.abs(pr_w.radii[None, :] - rho_e[:, None]) <= band)
             k = len(pr_w.radii) - 1 - np.argmax(near[:, ::-1], axis=1)
-            okw = near.any(axis=1)
+            okw = near.any(axis=1) & _reaches(pr_w, rho_e)
             if okw.sum() < 12:
                 break
             pts_w = (np.array([ecx, ecy]) + _subpixel(pr_w, k)[:, None] * u)[okw]
@@ -552,7 +560,8 @@ def detect_sphere(
         near: ``(cx, cy, r)`` where the ball is expected (e.g. found in another bracket of
             the same view): only candidates within half its radius of it, of a radius within
             30 % of it, are refined (it is one of them), with no ambiguity check and a
-            confidence floor of ``min(min_confidence, 0.2)``.
+            confidence floor of ``min(min_confidence, 0.2)``; the outline may run off the
+            frame (a hand crop cutting the ball: its visible arc still fixes the circle).
 
     Returns: :class:`SphereDetection` in ``image``'s pixels.
 
@@ -624,7 +633,7 @@ def detect_sphere(
             f"several candidate spheres: circles at ({bc.cx * g:.0f}, {bc.cy * g:.0f}) r {bc.r * g:.0f} and "
             f"({c1.cx * g:.0f}, {c1.cy * g:.0f}) r {c1.r * g:.0f} score alike; give one with --sphere CX,CY,R"
         )
-    tol = frame_tolerance
+    tol = frame_tolerance if near is None else float("inf")
     if bc.cx - bc.r < -tol or bc.cy - bc.r < -tol or bc.cx + bc.r > fine.shape[1] + tol or bc.cy + bc.r > fine.shape[0] + tol:
         raise SphereNotFoundError(
             f"the sphere at ({bc.cx * g:.0f}, {bc.cy * g:.0f}) r {bc.r * g:.0f} is cut by the frame of the {w}x{h} "

@@ -81,8 +81,10 @@ def locate_brackets(codes: Sequence[np.ndarray], circles: Sequence | None = None
     cr = found[ref]
     for i in range(p):
         if found[i] is None:
-            # the same ball, at about the same place and size (scaled by the photo's size)
+            # the same ball at about the same place: a hand crop shifts it by a few pixels; a
+            # resized photo (more than 20 % smaller or larger) scales it
             s = math.sqrt(codes[i].shape[0] * codes[i].shape[1] / (codes[ref].shape[0] * codes[ref].shape[1]))
+            s = 1.0 if abs(math.log(s)) < math.log(1.2) else s
             found[i] = detect_sphere(codes[i], linear=False, near=(cr.cx * s, cr.cy * s, cr.r * s)).circle
     scale = tuple(cr.r / c.r for c in found)
     shift = tuple(math.hypot(c.cx - cr.cx, c.cy - cr.cy) for c in found)
