@@ -109,7 +109,7 @@ def _to_cube_jit(env, rotation, size, k):
         # dOmega/dA at the fine texel centre (midpoint rule; only ratios within a block
         # matter, exact to O(1/fine^2)).
         w = (1.0 + sc * sc + tc * tc) ** -1.5
-        d = _cube._face_point(face, sc, tc, jnp)
+        d = _cube.face_point(face, sc, tc, jnp)
         return _block_mean(lookup(src, _rotate_back(rotation, d)), w, k)
 
     keys = jnp.stack([jnp.repeat(jnp.arange(6), nb), jnp.tile(jnp.arange(nb), 6)], axis=-1)

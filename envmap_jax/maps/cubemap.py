@@ -254,11 +254,14 @@ def padded_faces(faces: Float[Array, "6 S S C"]) -> Float[Array, "6 S+2 S+2 C"]:
 # Lookups
 
 
-def _gather(flat, idx):
+def gather_rows(flat, idx):
     """Rows ``flat[idx]`` of a (T, C) table for indices in range by construction (clipped
     upstream). ``lax.gather`` directly: no negative-index wrap, no bounds handling."""
     dn = jax.lax.GatherDimensionNumbers(offset_dims=(idx.ndim,), collapsed_slice_dims=(0,), start_index_map=(0,))
     return jax.lax.gather(flat, idx[..., None], dn, slice_sizes=(1, flat.shape[1]), mode="promise_in_bounds")
+
+
+_gather = gather_rows
 
 
 @jax.custom_jvp

@@ -28,8 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .cubemap import _gather, bilinear4, materialize
-from .sphere import _TINY, check_directions, rescale_directions, safe_atan2, safe_sqrt
+from .cubemap import bilinear4, gather_rows, materialize
+from .sphere import TINY, check_directions, rescale_directions, safe_atan2, safe_sqrt
 
 
 class LatLong(eqx.Module):
@@ -67,7 +67,7 @@ def _uv(dirs):
     value there is the pole's whatever the longitude, and 1 / rho^2 would overflow."""
     x, y, z = dirs[..., 0], dirs[..., 1], dirs[..., 2]
     rho2 = x * x + z * z
-    pole = rho2 <= _TINY
+    pole = rho2 <= TINY
     u = safe_atan2(jnp.where(pole, 0.0, x), jnp.where(pole, 0.0, -z)) * (0.5 / np.pi)
     u = jnp.where(u < 0, u + 1.0, u)
     rho = safe_sqrt(rho2)
@@ -241,8 +241,8 @@ def lookup_latlong(
         j = jnp.clip(jnp.floor(u * w), 0, w - 1).astype(jnp.int32)
         i = jnp.clip(jnp.floor(v * h), 0, h - 1).astype(jnp.int32)
         if isinstance(env, PaddedLatLong):
-            return _gather(env.padded.reshape(-1, c), (i + 1) * (w + 1) + j)
-        return _gather(env.image.reshape(-1, c), i * w + j)
+            return gather_rows(env.padded.reshape(-1, c), (i + 1) * (w + 1) + j)
+        return gather_rows(env.image.reshape(-1, c), i * w + j)
     padded = env if isinstance(env, PaddedLatLong) else pad_latlong(env)
     wp = w + 1
     flat = padded.padded.reshape(-1, c)

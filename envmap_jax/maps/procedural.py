@@ -120,7 +120,7 @@ def _cube_subsamples(size: int, k: int) -> np.ndarray:
     pos = ((c[:, None] + offs[None, :]) / size * 2.0 - 1.0).reshape(-1)
     tc, sc = np.meshgrid(pos, pos, indexing="ij")
     face = np.broadcast_to(np.arange(6)[:, None, None], (6,) + sc.shape)
-    p = _cube._face_point(face, np.broadcast_to(sc, face.shape), np.broadcast_to(tc, face.shape), np)
+    p = _cube.face_point(face, np.broadcast_to(sc, face.shape), np.broadcast_to(tc, face.shape), np)
     p = p / np.linalg.norm(p, axis=-1, keepdims=True)
     p = p.reshape(6, size, k, size, k, 3).transpose(0, 1, 3, 2, 4, 5)
     return p.reshape(6 * size * size, k * k, 3)
@@ -149,16 +149,16 @@ def procedural_sky(
     """
     sky = default_sky() if sky is None else sky
     if kind == "cube":
-        centres = _cube._texel_grid_np(size).reshape(-1, 3)
+        centres = _cube.texel_grid64(size).reshape(-1, 3)
         sub = _cube_subsamples(size, supersample)
-        omega = _cube._solid_angles_np(size).reshape(-1)
+        omega = _cube.solid_angles64(size).reshape(-1)
         vals = _rasterise(sky, centres, sub, omega)
         return _cube.CubeMap(jnp.asarray(vals.reshape(6, size, size, 3), dtype))
     if kind == "latlong":
         h, w = size, 2 * size
-        centres = _ll._texel_grid_np(h, w).reshape(-1, 3)
+        centres = _ll.texel_grid64(h, w).reshape(-1, 3)
         sub = _latlong_subsamples(h, w, supersample)
-        omega = _ll._solid_angles_np(h, w).reshape(-1)
+        omega = _ll.solid_angles64(h, w).reshape(-1)
         vals = _rasterise(sky, centres, sub, omega)
         return _ll.LatLong(jnp.asarray(vals.reshape(h, w, 3), dtype))
     raise ValueError(f"unknown kind {kind!r}; use 'cube' or 'latlong'")

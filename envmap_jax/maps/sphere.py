@@ -19,6 +19,7 @@ from jaxtyping import Array, Float
 from ..errors import ShapeError
 
 _TINY = 1e-30
+TINY = _TINY  # squared lengths at or below this count as zero (safe_norm, safe_sqrt, safe_normalize)
 
 
 def _sum_last(x: Float[Array, "... d"]) -> Float[Array, "..."]:
