@@ -3,6 +3,8 @@ lat-long poles (issue 14, items 3 and 4), against float64 references (tests/help
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -60,7 +62,7 @@ def test_cube_gradient_at_a_direction_of_length_1e30_is_exact():
         face, s, t = np_face_st(d[None])
         return float(np_cube_bilinear64(padded, 8, face, s, t)[0] @ cot)
 
-    grad = jax.grad(lambda d: lookup(cube, d) @ jnp.asarray(cot, jnp.float32))
+    grad = jax.jit(jax.grad(lambda d: lookup(cube, d) @ jnp.asarray(cot, jnp.float32)))
     for d in ([0.31, -0.47, 0.83], [0.9, 0.23, -0.35], [-0.21, 0.71, 0.13]):  # off texel centres (kinks)
         d = np.asarray(d, np.float32)
         g1 = np.asarray(grad(jnp.asarray(d)))
@@ -72,13 +74,18 @@ def test_cube_gradient_at_a_direction_of_length_1e30_is_exact():
             np.testing.assert_allclose(gs * scale, g1, rtol=1e-5, atol=1e-6 * np.abs(g1).max())
 
 
+@functools.lru_cache(maxsize=None)
+def _pole_grad():
+    return jax.jit(jax.grad(lambda e, d, c: lookup(e, d) @ c, argnums=1))
+
+
 @pytest.mark.parametrize("pole", [(0.0, 1.0, 0.0), (0.0, -1.0, 0.0), (0.0, 2.5, 0.0), (0.0, -0.5, 0.0)])
 def test_latlong_gradient_at_the_poles_is_the_central_difference_limit(pole):
     # Before: jax.grad gave (0, 0, 0) at the poles; float64 central differences do not.
     env = LatLong(jnp.asarray(IMAGE))
     img64 = IMAGE.astype(np.float64)
     cot = np.array([0.5, 1.0, -0.7])
-    g = np.asarray(jax.grad(lambda d: lookup(env, d) @ jnp.asarray(cot, jnp.float32))(jnp.asarray(pole, jnp.float32)))
+    g = np.asarray(_pole_grad()(env, jnp.asarray(pole, jnp.float32), jnp.asarray(cot, jnp.float32)))
     fd = _fd64(lambda d: float(np_latlong_bilinear64(img64, d[None])[0] @ cot), pole, 1e-7)
     assert np.abs(fd[[0, 2]]).max() > 0.05  # the test map has a real slope across the pole
     np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-5)  # measured 1e-6
@@ -90,43 +97,31 @@ def test_latlong_gradient_near_the_pole_matches_finite_differences():
     env = LatLong(jnp.asarray(IMAGE))
     img64 = IMAGE.astype(np.float64)
     cot = np.array([0.5, 1.0, -0.7])
-    grad = jax.grad(lambda d: lookup(env, d) @ jnp.asarray(cot, jnp.float32))
+    grad = lambda d: _pole_grad()(env, d, jnp.asarray(cot, jnp.float32))  # noqa: E731
     for d in ([0.01, 1.0, 0.02], [-0.03, -1.0, 0.01], [1e-3, 1.0, -2e-3]):
         g = np.asarray(grad(jnp.asarray(d, jnp.float32)))
         fd = _fd64(lambda q: float(np_latlong_bilinear64(img64, q[None])[0] @ cot), d, 1e-7)
         np.testing.assert_allclose(g, fd, rtol=2e-3, atol=2e-3 * np.abs(fd).max())  # measured 3e-5
 
 
-def test_every_map_is_finite_for_zero_tiny_and_denormal_directions():
-    dirs = np.array([[0, 0, 0], [-0.0, -0.0, 0.0], [1e-40, 0, 0], [0, -1e-45, 1e-40], [1e-30, -1e-30, 1e-30],
-                     [0, 1e-38, 0], [3e38, -3e38, 1.0], [1, 1, 1], [-1, 1, -1], [0, 0, -1]], np.float32)
-    for name, env in _maps().items():
-        if name == "mip":
-            continue
-        val, vjp = jax.vjp(lambda d: lookup(env, d), jnp.asarray(dirs))
-        (g,) = vjp(jnp.ones_like(val))
-        assert np.all(np.isfinite(np.asarray(val))), name
-        assert np.all(np.isfinite(np.asarray(g))), name
-        gm = jax.grad(lambda e: lookup(e, jnp.asarray(dirs)).sum())(env)
-        assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(gm)), name
+# Finiteness on zero, denormal, tiny and huge directions for every map type: tests/test_fuzz_maps.py.
 
 
 def test_prepared_maps_look_up_like_the_plain_ones_in_value_and_gradient():
-    from envmap_jax.maps import pad_latlong, prepare
+    from envmap_jax.maps import prepare
 
     d = jnp.asarray(np.random.default_rng(2).normal(size=(64, 3)), jnp.float32).at[0].set(jnp.array([0.0, 1.0, 0.0]))
     cot = jnp.asarray(np.random.default_rng(3).normal(size=(64, 3)), jnp.float32)
+    look = jax.jit(lookup, static_argnums=2)
+    grad = jax.jit(jax.grad(lambda e, q: jnp.vdot(lookup(e, q), cot), argnums=1))
     for env in (CubeMap(jnp.asarray(FACES)), LatLong(jnp.asarray(IMAGE))):
-        prepared = prepare(env)
+        prepared = jax.jit(prepare)(env)
         assert type(prepared).__name__ == ("PaddedCube" if isinstance(env, CubeMap) else "PaddedLatLong")
-        np.testing.assert_allclose(np.asarray(lookup(prepared, d)), np.asarray(lookup(env, d)), rtol=1e-6)
-        g0 = jax.grad(lambda q: jnp.vdot(lookup(env, q), cot))(d)
-        g1 = jax.grad(lambda q: jnp.vdot(lookup(prepared, q), cot))(d)
-        np.testing.assert_allclose(np.asarray(g1), np.asarray(g0), rtol=1e-5, atol=1e-6)
-    ll = LatLong(jnp.asarray(IMAGE))
-    np.testing.assert_array_equal(np.asarray(pad_latlong(ll).image), IMAGE)
-    for filt in ("nearest", "bilinear"):
-        np.testing.assert_array_equal(np.asarray(lookup(pad_latlong(ll), d, filt)), np.asarray(lookup(ll, d, filt)))
+        np.testing.assert_array_equal(np.asarray(prepared.faces if isinstance(env, CubeMap) else prepared.image),
+                                      FACES if isinstance(env, CubeMap) else IMAGE)
+        for filt in ("nearest", "bilinear"):
+            np.testing.assert_allclose(np.asarray(look(prepared, d, filt)), np.asarray(look(env, d, filt)), rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(grad(prepared, d)), np.asarray(grad(env, d)), rtol=1e-5, atol=1e-6)
 
 
 def test_lookups_and_conversions_make_no_host_transfers():
