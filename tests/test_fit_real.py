@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from envmap_jax.errors import PhotoError, SphereNotFoundError
+from envmap_jax.errors import SphereNotFoundError
 
 from tests.conftest import data_path
 
@@ -65,11 +65,9 @@ def test_olapietka_brackets_merge_and_ball():
 
     ph = [load_photo(data_path("probes", "olapietka_multiexposure", f"raw{i}.jpg")) for i in (1, 2, 3)]
     assert [p.exposure_time for p in ph] == pytest.approx([1 / 10, 1 / 40, 1 / 160])
-    # This camera's JPEGs disagree with their EXIF times (auto tone curve): trusting the
-    # metadata alone is refused...
-    with pytest.raises(PhotoError, match="inconsistent"):
-        merge_brackets(ph, relative_exposures="metadata")
-    # ...and by default the merge uses the exposure ratios measured on the pixels instead.
+    # This camera's JPEGs disagree with their EXIF times under an sRGB response (auto tone
+    # curve); the merge (its exposure and response logic: tests/test_photo.py) resolves it
+    # from the pixels by default, without a refusal.
     hdr = merge_brackets(ph)
     # the merge extends the range: fewer clipped pixels than the longest exposure alone
     assert np.asarray(hdr.clipped).mean() < 0.5 * np.asarray(ph[0].clipped).mean()

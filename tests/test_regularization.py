@@ -92,16 +92,20 @@ def test_gcv_choice_is_close_to_the_best_map():
 
 def test_auto_when_discrepancy_is_unreachable_and_the_misfit_rule():
     """A misfit the noise does not describe (the noise given 10x too small): chi^2 / N
-    cannot reach 1. ``auto`` estimates the overdispersion from the least-smoothed fit
-    (``c = chi^2_min / (N - dof)``, about 100 here) and applies the discrepancy principle
-    to the rescaled noise: the weight is then the one the true noise gives, times 100
-    (the data term in units of a noise 10x too small is 100x larger). ``misfit`` takes the
-    largest weight within one chi^2 standard deviation of the best fit."""
+    cannot reach 1. ``auto`` says so and keeps the smallest weight; ``model_error``
+    estimates the overdispersion from the least-smoothed fit (``c = chi^2_min / (N -
+    dof)``, about 100 here) and applies the discrepancy principle to the rescaled noise:
+    the weight is then about the one the true noise gives, times 100 (the data term in
+    units of a noise 10x too small is 100x larger). ``misfit`` takes the largest weight
+    within one chi^2 standard deviation of the best fit."""
     from envmap_jax.inverse.prior_weight import misfit_prior_weight
 
     _, prob = _problem(64, 8, 0.02)
     small = prob._replace(sigma=prob.sigma * 0.1, h_data=prob.h_data * 100.0)
-    fit = F.fit_map(small, prior_weight="auto", loss="l2", prior="smooth")
+    auto = F.fit_map(small, prior_weight="auto", loss="l2", prior="smooth")
+    assert auto.rule.startswith("smallest weight"), auto.rule
+    assert auto.prior_weight == pytest.approx(1e-6)
+    fit = F.fit_map(small, prior_weight="model_error", loss="l2", prior="smooth")
     ok = F.fit_map(prob, prior_weight="auto", loss="l2", prior="smooth")
     assert fit.rule.startswith("discrepancy principle with the model error"), fit.rule
     assert ok.rule.startswith("discrepancy"), ok.rule
@@ -109,7 +113,7 @@ def test_auto_when_discrepancy_is_unreachable_and_the_misfit_rule():
     # principle's chi^2 = N (up to the search's 20 % band and the dof estimate).
     true_chi2 = fit.chi2 / 100.0 / fit.num_data
     ratio = fit.prior_weight / ok.prior_weight
-    print("auto: chi2/N in the true noise", true_chi2, "weights", fit.prior_weight, ok.prior_weight, "ratio", ratio)
+    print("model_error: chi2/N in the true noise", true_chi2, "weights", fit.prior_weight, ok.prior_weight, "ratio", ratio)
     assert 0.7 < true_chi2 < 1.3  # measured 0.88
     # The weight itself: chi^2 is flat in log lam near the target, so the band allows a
     # wide range of weights; the order of magnitude is the data term's 100x.

@@ -105,10 +105,11 @@ def fit_config_from_args(args):
             raise UsageError(f"--size must be a positive integer or 'auto', got {args.size!r}")
         check_memory(f"fit at --size {size}", estimate_fit_bytes(size))
     prior_weight = args.prior_weight
-    if prior_weight not in ("auto", "discrepancy", "gcv", "misfit"):
+    if prior_weight not in ("auto", "discrepancy", "model_error", "gcv", "misfit"):
         prior_weight = floats(prior_weight, 1, "--prior-weight")[0]
         if not (prior_weight >= 0 and math.isfinite(prior_weight)):
-            raise UsageError(f"--prior-weight must be auto, discrepancy, gcv, misfit or a number >= 0; got {args.prior_weight!r}")
+            raise UsageError("--prior-weight must be auto, discrepancy, model_error, gcv, misfit or a number >= 0; "
+                             f"got {args.prior_weight!r}")
     if not (args.model_error >= 0 and math.isfinite(args.model_error)):
         raise UsageError(f"--model-error must be a number >= 0; got {args.model_error}")
     roughness = None
@@ -243,6 +244,6 @@ def add_fit_parser(sub) -> None:
     s.add_argument("--loss", default="auto", choices=["auto", "l2", "huber", "cauchy"],
                    help="data loss (auto: l2; a robust loss drops a sun's energy, and several views' photographers are masked)")
     s.add_argument("--prior-weight", default="auto", metavar="W",
-                   help="smoothness weight: auto (discrepancy principle, with the model error estimated from the fit where chi2 = N is out of reach), discrepancy, gcv, misfit, or a number")
+                   help="smoothness weight: auto (discrepancy principle; the smallest weight, with a warning, where chi2 = N is out of reach), discrepancy, model_error (discrepancy with the model error estimated from the least-smoothed fit), gcv, misfit, or a number")
     s.add_argument("--progress", action="store_true", help="print the solver's progress")
     s.set_defaults(func=cmd_fit)

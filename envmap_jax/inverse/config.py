@@ -17,7 +17,7 @@ from ..errors import MaterialError
 Loss = Literal["l2", "huber", "cauchy"]
 LossChoice = Literal["auto", "l2", "huber", "cauchy"]
 Prior = Literal["relative", "smooth", "tv"]
-PriorRule = Literal["auto", "discrepancy", "gcv", "misfit"]
+PriorRule = Literal["auto", "discrepancy", "model_error", "gcv", "misfit"]
 Interpolation = Literal["bilinear", "area"]
 InterpolationChoice = Literal["auto", "bilinear", "area"]
 MapModel = Literal["cube", "sh"]
@@ -68,8 +68,8 @@ class FitConfig:
     8-bit photos.
 
     Solve: ``loss`` (``"auto"``: l2), ``prior`` (``"relative"``, ``"smooth"``, ``"tv"``),
-    ``prior_weight`` (a number or a rule: ``"auto"``, ``"discrepancy"``, ``"gcv"``,
-    ``"misfit"``; :mod:`.prior_weight`), ``prior_range`` (the search's bounds),
+    ``prior_weight`` (a number or a rule: ``"auto"``, ``"discrepancy"``,
+    ``"model_error"``, ``"gcv"``, ``"misfit"``; :func:`~.solve.fit_map`), ``prior_range`` (the search's bounds),
     ``max_solves``, ``solver`` (``"gn"`` or ``"lm"``), ``delta`` (robust loss scale, in
     units of sigma), ``uncertainty`` (per-texel posterior std), ``progress``.
     """

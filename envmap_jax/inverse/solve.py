@@ -130,11 +130,13 @@ def fit_map(
     the map's radiance scale and the data in units of the noise), ``"discrepancy"``: the
     discrepancy principle ``chi^2 = N`` searched over ``lam_range`` (at most
     ``max_solves`` warm-started solves), ``"gcv"``: generalised cross-validation on the
-    problem linearised at a first fit (:mod:`.prior_weight`), ``"auto"``: the
+    problem linearised at a first fit (:mod:`.prior_weight`), ``"model_error"``: the
     discrepancy principle, and where the smallest weight already misfits (``chi^2 > N``:
     model error the noise level does not describe) the discrepancy principle on the noise
     rescaled by the overdispersion ``c = chi^2_min / (N - dof)`` estimated from that fit
-    (``dof``: the texel channels the pixels see), i.e. ``chi^2 = c N``; or ``"misfit"``:
+    (``dof``: the texel channels the pixels see), i.e. ``chi^2 = c N``; ``"auto"``: the
+    same, but the smallest weight where ``chi^2 = N`` is out of reach (the pipeline
+    reports that weight as a warning); or ``"misfit"``:
     the largest weight whose ``chi^2`` stays within one standard deviation of the best
     fit's
     (:func:`~.prior_weight.misfit_prior_weight`). The rule used is
@@ -187,8 +189,9 @@ def fit_map(
     rule = "given"
     gcv = None
     if isinstance(prior_weight, str):
-        if prior_weight not in ("auto", "discrepancy", "gcv", "misfit"):
-            raise ValueError(f"prior_weight must be a number, 'auto', 'discrepancy', 'gcv' or 'misfit'; got {prior_weight!r}")
+        if prior_weight not in ("auto", "discrepancy", "model_error", "gcv", "misfit"):
+            raise ValueError("prior_weight must be a number, 'auto', 'discrepancy', 'model_error', 'gcv' or 'misfit'; "
+                             f"got {prior_weight!r}")
         if prior_weight in ("gcv", "misfit"):
             x_fit, rec = (x_init, history[-1]) if history else run(min(max(1e-2, lam_range[0]), lam_range[1]), x_init)
             lin = linearize_problem(prob, np.asarray(x_fit), cfg.loss, cfg.delta)
@@ -199,20 +202,27 @@ def fit_map(
                 lam_sel, gcv = misfit_prior_weight(lin, lam_range)
                 rule = "discrepancy with the misfit as noise"
             x_fit, rec = run(lam_sel, x_fit)
-        elif prior_weight == "discrepancy":
+        elif prior_weight in ("discrepancy", "auto"):
             x_fit, rec = discrepancy_search(run, x_init, lam_range, max_solves)
             rule = "discrepancy principle chi2 = N"
+            if (prior_weight == "auto" and rec["finite"] and rec["prior_weight"] <= lam_range[0] * 1.001
+                    and rec["chi2"] > 1.5 * max(rec["num_data"], 1)):
+                # The model cannot reach the noise level at any weight: the smallest weight
+                # trusts the data most (the pipeline reports it as a warning). Smoothing to
+                # a noise rescaled by the misfit ("model_error") blurs the sharpest sources,
+                # whose misfit dominates it (test_fit_mitsuba's lamps).
+                rule = ("smallest weight: chi2 = N unreachable (chi2/N = "
+                        f"{rec['chi2'] / max(rec['num_data'], 1):.3g} at the smallest weight)")
         else:
-            # "auto": the least-smoothed fit tells whether chi2 = N is reachable. Where it
-            # is not, the misfit is model error the noise level does not describe; it is
-            # estimated from that fit as an overdispersion c = chi2_min / (N - dof), dof
-            # the texel channels the pixels see (each fitted at the smallest weight), and
-            # the discrepancy principle is applied to the noise so rescaled: chi2 = c N.
+            # "model_error": the least-smoothed fit tells whether chi2 = N is reachable.
+            # Where it is not, the misfit is model error the noise level does not describe,
+            # estimated from that fit as an overdispersion c = chi2_min / (N - dof), dof the
+            # texel channels the pixels see (each fitted at the smallest weight); the
+            # discrepancy principle is then applied to the noise so rescaled: chi2 = c N.
             x_lo, rec_lo = run(lam_range[0], x_init)
             num = max(rec_lo["num_data"], 1)
             factor = 1.0
             rule = "discrepancy principle chi2 = N"
-            # chi2 = N is out of reach: even the smallest weight misfits by more.
             if rec_lo["finite"] and rec_lo["chi2"] > num:
                 dof = min(3.0 * _seen_texels(prob), 0.99 * num)
                 factor = rec_lo["chi2"] / (num - dof)
