@@ -398,7 +398,11 @@ AUTO_ORDERS = (2, 4, 6, 8)
 AUTO_LIGHTS = (0, 4, 16, 64, 256, 1024)
 AUTO_GRIDS = (4, 8, 16, 32)
 AUTO_GRID_LIGHTS = (0, 16, 64, 256, 1024, 4096)
-AUTO_CONTRASTS = (2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0)
+AUTO_CONTRASTS = ()
+"""Default contrasts of the split family: none (opt-in). On the shared maps and the
+procedural sky its estimates did not beat the texel/grid families' (the disc of a
+texelised lamp differs from its texels by up to 3.7 % at the lamp's horizon), and the
+search costs ~20 s per 1k map; pass e.g. ``contrasts=(2, 4, 8, 16, 32, 64, 128)``."""
 _AUTO_REF_NORMALS = 6 * 32 * 32
 
 
