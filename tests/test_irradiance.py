@@ -407,3 +407,21 @@ def test_irradiance_command_helper():
         assert "threejs_SphericalHarmonics3" in text and info["method"] == method
     with pytest.raises(ValueError):
         lt.irradiance_command(sky, method="nope")
+
+
+def test_split_family_disc_lights_plus_residual_sh():
+    """Clustered disc lights (lighting.split) + order-4 SH of the residual, reused under jit."""
+    from envmap_jax.lighting.split import find_light_clusters
+
+    sky = procedural_sky(16)
+    n = jnp.asarray(fibonacci_sphere(300), jnp.float32)
+    clusters = find_light_clusters(sky, 4.0)
+    f = jax.jit(lambda faces: lt.fit_irradiance_model(CubeMap(faces), 0, 4, clusters=clusters)(n))
+    ref = np.asarray(lt.irradiance(sky, n, method="exact"))
+    rel = _per_normal_rel(np.asarray(f(sky.faces)), ref)
+    # Measured 0.32 % mean, 7.4 % max (6 x 16^2 cube: each lamp is a few 5.6-degree texels,
+    # whose outline the disc only approximates where the lamp straddles the horizon).
+    assert rel.mean() <= 0.01 and rel.max() <= 0.10, (rel.mean(), rel.max())
+    model = lt.irradiance_auto(sky, num_normals=300, contrasts=(4.0,))
+    fams = {c["family"] for c in model.describe()["candidates"]}
+    assert "split" in fams
