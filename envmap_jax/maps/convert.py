@@ -75,17 +75,30 @@ def prepare(env: EnvMap) -> EnvMap:
     return env
 
 
-# Fine samples per block of a blocked conversion: the working set of a block (directions,
-# values, weights) is ~40 bytes a sample, so ~40 MB whatever the map sizes.
-BLOCK_SAMPLES = 1 << 20
+# Fine samples per block of a blocked conversion: a block's working set (directions,
+# values, weights; ~40 bytes a sample) stays in cache, ~2.6 MB, whatever the map sizes
+# (blocks of 2^20 samples ran 2-4x slower per sample).
+BLOCK_SAMPLES = 1 << 16
+
+
+def _sum_blocks(x, k, axis):
+    """Sum of each run of ``k`` consecutive entries along ``axis`` (negative), as explicit
+    adds of strided slices: XLA's CPU reduction over a short inner axis of a reshape ran
+    ~4x slower than the adds (it dominated the supersampled conversions)."""
+    axis = axis % x.ndim
+    n = x.shape[axis] // k
+    x = x.reshape(x.shape[:axis] + (n, k) + x.shape[axis + 1:])
+    take = lambda i: jax.lax.index_in_dim(x, i, axis + 1, keepdims=False)  # noqa: E731
+    out = take(0)
+    for i in range(1, k):
+        out = out + take(i)
+    return out
 
 
 def _block_mean(vals, weights, k):
     """Solid-angle-weighted mean over k x k blocks of (..., A*k, B*k, C) fine samples."""
-    *lead, ak, bk, c = vals.shape
-    a, b = ak // k, bk // k
-    v = (vals * weights[..., None]).reshape(*lead, a, k, b, k, c).sum(axis=(-4, -2))
-    w = weights.reshape(*lead, a, k, b, k).sum(axis=(-3, -1))
+    v = _sum_blocks(_sum_blocks(vals * weights[..., None], k, -3), k, -2)
+    w = _sum_blocks(_sum_blocks(weights, k, -2), k, -1)
     return v / jnp.where(w > 0, w, 1.0)[..., None]
 
 
