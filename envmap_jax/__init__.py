@@ -1,6 +1,6 @@
 """envmap_jax: differentiable environment lighting in JAX.
 
-Stages (DESIGN.md): maps (what a map is) -> lighting (what a map does to a surface) ->
+Stages (docs/conventions.md): maps (what a map is) -> lighting (what a map does to a surface) ->
 render (images of objects under a map); inverse (maps from photos) builds on all three.
 Every public function is pure and composes with jax.jit, jax.grad, jax.jvp and jax.vmap.
 """

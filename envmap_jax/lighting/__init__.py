@@ -1,4 +1,4 @@
-"""lighting stage (see DESIGN.md): what a map does to a surface.
+"""lighting stage (see docs/conventions.md): what a map does to a surface.
 
 - :mod:`.sh`: real spherical harmonics of any order (evaluation, projection, rotation, windows)
 - :mod:`.irradiance`: diffuse irradiance, methods "exact", "sh", "auto"; irradiance maps

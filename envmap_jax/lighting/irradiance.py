@@ -153,7 +153,7 @@ def eval_quadratic_form(m: Float[Array, "C 4 4"], normals: Float[Array, "... 3"]
 @functools.lru_cache(maxsize=64)
 def _irradiance_bands(order: int) -> np.ndarray:
     """Flat indices of the bands with A_l != 0 (l = 0, 1 and even l) up to ``order``."""
-    band = _sh._band_of_index(order)
+    band = _sh.band_of_index(order)
     return np.nonzero((band <= 1) | (band % 2 == 0))[0]
 
 
@@ -180,7 +180,7 @@ def irradiance_exact(
     flat = normals.reshape(-1, 3).astype(dtype)
     t = values.shape[0]
     tb = min(texel_block, t)
-    nbt, tp = _quad._block_rows(t, tb)
+    nbt, tp = _quad.block_rows(t, tb)
     power = values * jnp.asarray(omega_np, dtype)[:, None]
     dirs = jnp.asarray(dirs_np, dtype)
     if tp != t:
@@ -275,7 +275,7 @@ def eval_irradiance_model(model: IrradianceModel, normals: Float[Array, "... 3"]
 def _cell_index_np(kind: str, shape: tuple, cells: int) -> np.ndarray:
     """Index of the cube-grid cell (face size ``cells``) containing each texel centre."""
     dirs, _ = _quad.texel_geometry(kind, shape)
-    face, sc, tc, ma = _cube._face_select(dirs[:, 0], dirs[:, 1], dirs[:, 2], np)
+    face, sc, tc, ma = _cube.face_select(dirs[:, 0], dirs[:, 1], dirs[:, 2], np)
     j = np.clip(np.floor((sc / ma + 1.0) * 0.5 * cells), 0, cells - 1).astype(np.int64)
     i = np.clip(np.floor((tc / ma + 1.0) * 0.5 * cells), 0, cells - 1).astype(np.int64)
     return ((face * cells + i) * cells + j).astype(np.int32)
@@ -390,7 +390,7 @@ def _projection_weights_sel(kind: str, shape: tuple, order: int) -> np.ndarray:
     """float32 ``Y_k(w_t) Omega_t`` for the irradiance bands only (cached)."""
     sel = _irradiance_bands(order)
     dirs, omega = _quad.texel_geometry(kind, shape)
-    y = _sh._sh_eval_np(order, dirs)[:, sel]
+    y = _sh.sh_eval64(order, dirs)[:, sel]
     return (y * omega[:, None]).astype(np.float32)
 
 
@@ -421,7 +421,7 @@ def _np_project(order: int, dirs: np.ndarray, power: np.ndarray, chunk: int = 65
     """float64 ``sum_t P_t Y(w_t)`` in chunks (numpy)."""
     out = np.zeros((_sh.num_coeffs(order), power.shape[1]))
     for s in range(0, dirs.shape[0], chunk):
-        out += _sh._sh_eval_np(order, dirs[s : s + chunk]).T @ power[s : s + chunk]
+        out += _sh.sh_eval64(order, dirs[s : s + chunk]).T @ power[s : s + chunk]
     return out
 
 
@@ -508,8 +508,8 @@ def irradiance_auto(
     rows = []
     lmax = max(orders)
     c_full = _np_project(lmax, dirs_np, power)
-    y_lights = _sh._sh_eval_np(lmax, l_dirs)
-    y_probes = _sh._sh_eval_np(lmax, probes)
+    y_lights = _sh.sh_eval64(lmax, l_dirs)
+    y_probes = _sh.sh_eval64(lmax, probes)
     a_full = _a_per_coeff(lmax) * (sh_window(lmax, window) if window else 1.0)
     for order in orders:
         nk = _sh.num_coeffs(order)
@@ -545,7 +545,7 @@ def irradiance_auto(
             sp.lights.directions, sp.lights.intensities, sp.lights.angular_radius))), jnp.asarray(probes)), np.float64)
         idx = np.asarray(cl.texels)
         excess = vals64[idx] * np.maximum(0.0, 1.0 - cl.threshold / np.maximum(lum[idx], 1e-300))[:, None]
-        y_texels = _sh._sh_eval_np(lmax, dirs_np[idx])
+        y_texels = _sh.sh_eval64(lmax, dirs_np[idx])
         for order in orders:
             nk = _sh.num_coeffs(order)
             a = _a_per_coeff(order) * (sh_window(order, window) if window else 1.0)

@@ -41,9 +41,9 @@ def texel_geometry(kind: str, shape: tuple[int, ...]) -> tuple[np.ndarray, np.nd
     """
     if kind == "cube":
         size = shape[0]
-        return _cube._texel_grid_np(size).reshape(-1, 3), _cube._solid_angles_np(size).reshape(-1)
+        return _cube.texel_grid64(size).reshape(-1, 3), _cube.solid_angles64(size).reshape(-1)
     h, w = shape
-    return _ll._texel_grid_np(h, w).reshape(-1, 3), _ll._solid_angles_np(h, w).reshape(-1)
+    return _ll.texel_grid64(h, w).reshape(-1, 3), _ll.solid_angles64(h, w).reshape(-1)
 
 
 def map_layout(env) -> tuple[str, tuple[int, ...], Float[Array, "T C"]]:
@@ -93,7 +93,7 @@ def tree_sum(x: Float[Array, "N ..."]) -> Float[Array, "..."]:
     return x[0]
 
 
-def _block_rows(n: int, block: int) -> tuple[int, int]:
+def block_rows(n: int, block: int) -> tuple[int, int]:
     """Number of blocks and padded length for splitting ``n`` rows into ``block``-sized blocks."""
     nb = max(1, -(-n // block))
     return nb, nb * block
@@ -108,7 +108,7 @@ def blocked_weighted_sum(
     added by :func:`tree_sum`, so the total error grows like ``log2(T / block)``, not ``T``.
     """
     t = weights.shape[0]
-    nb, tp = _block_rows(t, block)
+    nb, tp = block_rows(t, block)
     if tp != t:
         weights = jnp.concatenate([weights, jnp.zeros((tp - t,) + weights.shape[1:], weights.dtype)])
         values = jnp.concatenate([values, jnp.zeros((tp - t,) + values.shape[1:], values.dtype)])

@@ -79,7 +79,7 @@ def sh_order_of(n_coeffs: int) -> int:
     return order
 
 
-def _band_of_index(order: int) -> np.ndarray:
+def band_of_index(order: int) -> np.ndarray:
     """Band ``l`` of every flat index, ((order+1)^2,) int."""
     return np.concatenate([np.full(2 * l + 1, l) for l in range(order + 1)])
 
@@ -130,8 +130,8 @@ def sh_eval(order: int, dirs: Float[Array, "... 3"]) -> Float[Array, "... K"]:
     return jnp.stack(basis, axis=-1)
 
 
-def _sh_eval_np(order: int, dirs: np.ndarray) -> np.ndarray:
-    """float64 numpy version of :func:`sh_eval` for unit ``dirs``."""
+def sh_eval64(order: int, dirs: np.ndarray) -> np.ndarray:
+    """float64 numpy version of :func:`sh_eval` for unit ``dirs`` (..., 3) -> (..., (order+1)^2)."""
     d = np.asarray(dirs, np.float64)
     return np.stack(_sh_basis(int(order), d[..., 0], d[..., 1], d[..., 2], np), axis=-1)
 
@@ -144,7 +144,7 @@ def _sh_eval_np(order: int, dirs: np.ndarray) -> np.ndarray:
 def _projection_weights_np(kind: str, shape: tuple[int, ...], order: int) -> np.ndarray:
     """(T, K) float64 ``Y_k(w_t) * Omega_t`` for a layout (cached; the map is not involved)."""
     dirs, omega = _texel_geometry_np(kind, shape)
-    return _sh_eval_np(order, dirs) * omega[:, None]
+    return sh_eval64(order, dirs) * omega[:, None]
 
 
 def sh_project(env, order: int) -> Float[Array, "K C"]:
@@ -206,7 +206,7 @@ def sh_rotation_matrix(order: int, rotation: Float[Array, "3 3"]) -> Float[Array
     y = sh_eval(order, dirs)
     y_rot = sh_eval(order, jnp.einsum("ij,nj->ni", rotation, dirs))
     d = jnp.einsum("ni,nj,n->ij", y_rot, y, jnp.asarray(w_np, rotation.dtype))
-    band = _band_of_index(order)
+    band = band_of_index(order)
     return jnp.where(jnp.asarray(band[:, None] == band[None, :]), d, 0.0)
 
 
@@ -287,7 +287,7 @@ def sh_window(order: int, kind: str = "hann", width: float | None = None) -> np.
     Multiply coefficients by ``window[:, None]`` (or use :func:`apply_sh_window`).
     """
     bands = sh_band_window(order, kind, width)
-    return bands[_band_of_index(int(order))]
+    return bands[band_of_index(int(order))]
 
 
 def apply_sh_window(coeffs: Float[Array, "K C"], kind: str = "hann", width: float | None = None):
@@ -324,7 +324,7 @@ def clamped_cosine_sh(l: int) -> float:
 
 def zonal_kernel_coeffs(order: int) -> np.ndarray:
     """Per-coefficient clamped-cosine factors ``A_l`` (repeated over m), ((order+1)^2,) float64."""
-    return np.asarray([clamped_cosine_sh(int(l)) for l in _band_of_index(order)])
+    return np.asarray([clamped_cosine_sh(int(l)) for l in band_of_index(order)])
 
 
 def clamped_cosine_kernel(order: int, x, window: str | None = None) -> np.ndarray:

@@ -23,7 +23,7 @@ frame) and return 9 RGB triples in the order L00, L1-1, L10, L11, L2-2, L2-1, L2
   (``SH3ylmBasisConstants`` negative for L1-1, L11, L2-1, L21), so those four change
   sign; the loader divides by pi (``convertIrradianceToLambertianRadiance``).
 
-Orientation. The coefficients describe the map *as this library reads it* (DESIGN.md:
+Orientation. The coefficients describe the map *as this library reads it* (docs/conventions.md:
 the centre column looks along +Z). three.js reads the same equirectangular file rotated
 by 90 degrees about +Y (``equirectUv``: the centre column looks along +X), so a user who
 loads the ``.hdr`` in a three.js scene and wants its LightProbe to agree needs the SH of

@@ -136,8 +136,8 @@ def _mip_sampler(mip: CubeMip):
         l0 = jnp.clip(jnp.floor(lod), 0, max(nl - 2, 0)).astype(jnp.int32)
         frac = (lod - l0.astype(lod.dtype))[..., None]
         l1 = jnp.minimum(l0 + 1, nl - 1)
-        a = _cube._bilinear_flat(flat, face, s, t, size_tab[l0], off_tab[l0])
-        b = _cube._bilinear_flat(flat, face, s, t, size_tab[l1], off_tab[l1])
+        a = _cube.bilinear_flat(flat, face, s, t, size_tab[l0], off_tab[l0])
+        b = _cube.bilinear_flat(flat, face, s, t, size_tab[l1], off_tab[l1])
         return a + frac * (b - a)
 
     return sample
@@ -404,8 +404,9 @@ def split_sum_fresnel_table(n: int = 32, nodes: int = 33, samples: int = 8192, g
 
 
 @functools.lru_cache(maxsize=8)
-def _fresnel_table_np(n: int, nodes: int, samples: int, geometry: str) -> np.ndarray:
-    # Built once per process (a constant of the shading, independent of map and material).
+def cached_split_sum_fresnel_table(n: int, nodes: int, samples: int, geometry: str) -> np.ndarray:
+    """:func:`split_sum_fresnel_table` as a host array, built once per process and cached
+    (read-only use): a constant of the shading, independent of map and material."""
     with jax.ensure_compile_time_eval():
         return np.asarray(split_sum_fresnel_table(n, nodes, samples, geometry))
 

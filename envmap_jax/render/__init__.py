@@ -1,4 +1,4 @@
-"""render stage (see DESIGN.md): cameras, G-buffers (analytic sphere, embree meshes),
+"""render stage (see docs/conventions.md): cameras, G-buffers (analytic sphere, embree meshes),
 materials and shading, the ``render`` entry point and dynamic cube maps."""
 
 from .camera import (

@@ -1,7 +1,7 @@
 """Cameras (pinhole with a vertical field of view, orthographic), their GLSL-style P, V, M
 matrices, and primary rays with stratified sub-pixel samples.
 
-Conventions. World frame right-handed, +Y up (DESIGN.md). The camera sits at ``eye`` and
+Conventions. World frame right-handed, +Y up (docs/conventions.md). The camera sits at ``eye`` and
 looks at ``target``; its frame is ``f = normalize(target - eye)``,
 ``r = normalize(f x up)`` (image +X, to the right), ``u = r x f`` (image up). Eye space
 is OpenGL's: the camera looks along -Z, +X right, +Y up, so ``V`` (``gluLookAt``) maps
@@ -207,7 +207,9 @@ def _check_size(width: int, height: int, spp: int) -> None:
             raise ShapeError(f"image {name} must be a positive integer; got {v!r}")
 
 
-def _radical_inverse_base2(i: np.ndarray) -> np.ndarray:
+def radical_inverse_base2(i: np.ndarray) -> np.ndarray:
+    """Van der Corput radical inverse in base 2 of non-negative integers ``i`` (< 2^32):
+    the bits of ``i`` mirrored about the binary point, float64 in [0, 1)."""
     i = i.astype(np.uint32)
     i = ((i << 16) | (i >> 16)) & 0xFFFFFFFF
     i = ((i & 0x55555555) << 1) | ((i & 0xAAAAAAAA) >> 1)
@@ -234,7 +236,7 @@ def subpixel_offsets(spp: int, key: jax.Array | None = None, shape: tuple[int, .
         base = np.stack([gx.ravel(), gy.ravel()], axis=-1)
     else:
         k = np.arange(spp)
-        base = np.stack([(k + 0.5) / spp, _radical_inverse_base2(k)], axis=-1)
+        base = np.stack([(k + 0.5) / spp, radical_inverse_base2(k)], axis=-1)
     base = jnp.asarray(base, jnp.float32)
     if key is None:
         return jnp.broadcast_to(base, shape + (spp, 2))

@@ -1,7 +1,7 @@
 """Dynamic cube maps: the six 90-degree views of a mesh scene seen from a point, as a CubeMap.
 
 Each face is rendered with rays from ``center`` through that face's texels, so the faces
-come out exactly in our OpenGL orientation (DESIGN.md): texel ``(i, j)`` of face ``f``
+come out exactly in our OpenGL orientation (docs/conventions.md): texel ``(i, j)`` of face ``f``
 is the direction ``face_st_to_dir(f, (j + u) / S, (i + v) / S)`` for sub-texel samples
 ``(u, v)``. Equivalently, face ``f`` is the left-right mirror image of a 90-degree pinhole
 render (:func:`face_camera`) with the face's forward and image-up vectors, which the tests
@@ -89,7 +89,7 @@ def dynamic_cubemap(
         face = face.reshape(d.shape[:-1])
         gbuf = _geo.shade_points_on_mesh(mesh, jnp.asarray(face), jnp.asarray(bary.reshape(d.shape), jnp.float32),
                                          jnp.asarray(o), jnp.asarray(d), smooth=smooth)
-        method = "mirror" if _sh._is_zero(mat.roughness) else "fast"
+        method = "mirror" if _sh.is_concrete_zero(mat.roughness) else "fast"
         radiance = _sh.shade(env, gbuf, mat, method=method, irradiance_method=irradiance_method, filter=filter)
         nearer = np.asarray(gbuf.mask) & (np.asarray(gbuf.depth) < depth)
         depth = np.where(nearer, np.asarray(gbuf.depth), depth)

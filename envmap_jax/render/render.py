@@ -19,8 +19,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .. import io as _io
 from ..errors import CameraError, ImageReadError, ShapeError
+from ..lighting.irradiance import irradiance_map
 from ..lighting.split_specular import prefilter_split
+from ..maps.lookup import lookup
+from ..maps.sphere import dot
 from . import camera as _cam
 from . import geometry as _geo
 from . import shading as _sh
@@ -60,16 +64,14 @@ def _sample_rays(camera, width, height, spp, key):
 
 def _shade_slice(env, gbuf, material, opts, sample_key):
     if opts.get("irradiance_map") is not None and material.kind in ("diffuse", "plastic"):
-        from ..maps.lookup import lookup
-
         # Irradiance is smooth: a bilinear lookup of a small precomputed irradiance cube map.
         irr = lookup(opts["irradiance_map"], gbuf.normal)
         if material.kind == "diffuse":
             radiance = _sh.shade_diffuse(env, gbuf, material, irradiance=irr)
         else:
-            cos = jnp.clip(_sh._dot(gbuf.normal, gbuf.view), 0.0, 1.0)
-            spec = _sh._specular(env, gbuf, material, opts["method"], opts["num_samples"], sample_key,
-                                 opts["prefiltered"], opts["filter"])
+            cos = jnp.clip(dot(gbuf.normal, gbuf.view), 0.0, 1.0)
+            spec = _sh.shade_specular(env, gbuf, material, opts["method"], opts["num_samples"], sample_key,
+                                       opts["prefiltered"], opts["filter"])
             radiance = spec + (1.0 - _sh.fresnel_dielectric(cos, material.eta)) * _sh.shade_diffuse(
                 env, gbuf, material, irradiance=irr)
         sky = _sh.background(env, gbuf, opts["filter"]) if opts["background"] else None
@@ -125,17 +127,11 @@ def _irradiance_cube(env, size: int = 32):
     ``method="auto"`` picks its model from the map's values, so it needs a concrete map;
     under ``grad``/``jit`` of the map the exact convolution is used instead.
     """
-    try:
-        from ..lighting.irradiance import irradiance_map
-    except ImportError:
-        return None
     method = "auto" if _concrete(env) else "exact"
     return irradiance_map(env, size=size, method=method)
 
 
 def _env_channels(env) -> int:
-    from ..maps.lookup import lookup
-
     return int(jax.eval_shape(lambda e: lookup(e, jnp.zeros((1, 3)) + jnp.array([0.0, 0.0, 1.0])), env).shape[-1])
 
 
@@ -200,7 +196,7 @@ def render(
     camera = _cam.look_at() if camera is None else camera
     if method not in ("fast", "reference", "mirror"):
         raise ValueError(f"unknown method {method!r}; use 'fast', 'reference' or 'mirror'")
-    if method in ("fast", "reference") and _concrete(material.roughness) and _sh._is_zero(material.roughness):
+    if method in ("fast", "reference") and _concrete(material.roughness) and _sh.is_concrete_zero(material.roughness):
         method = "mirror"  # smooth surface: the exact mirror lookup (decided before tracing)
     needs_prefilter = (
         method == "fast" and material.kind != "diffuse"
@@ -299,8 +295,6 @@ def render_to_file(
     and renames it). ``size`` is ``"W,H"`` or (W, H); ``eye``/``target``/``up`` are
     ``"X,Y,Z"`` strings or triples; ``fov`` is the vertical field of view in degrees.
     """
-    from .. import io as _io
-
     env_path, out_path = os.fspath(env_path), os.fspath(out_path)
     width, height = _parse_size(size)
     if not isinstance(spp, (int, np.integer)) or spp <= 0:

@@ -18,10 +18,23 @@ compared against Mitsuba use the very same constants.
 
 from __future__ import annotations
 
+import math as _math
+
+import jax as _jax
 import jax.numpy as jnp
+import numpy as _np
 from jaxtyping import Array, Float
 
+from ..lighting import specular as _spec
+from ..lighting.irradiance import irradiance as _irradiance  # ``irradiance`` is shade_diffuse's argument
+from ..lighting.split_specular import SplitSpecular, shade_lights_ggx
+from ..maps import cubemap as _cm
+from ..maps import latlong as _ll
+from ..maps.convert import to_cube
+from ..maps.lookup import lookup as _lookup
+from ..maps.sphere import dot as _dot, frame as _frame, reflect as _reflect, safe_normalize as _safe_normalize
 from ..maps.sphere import safe_sqrt
+from .camera import radical_inverse_base2
 
 _DEN_MIN = 1e-12
 
@@ -145,15 +158,6 @@ def conductor_preset(name: str) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
 # Every ``shade_*`` function returns the outgoing radiance (..., C) at every G-buffer
 # entry (misses included, where it is meaningless; :func:`composite` masks them).
 
-import math as _math  # noqa: E402
-
-import jax as _jax  # noqa: E402
-import numpy as _np  # noqa: E402
-
-from ..lighting.split_specular import SplitSpecular, shade_lights_ggx  # noqa: E402
-from ..maps.lookup import lookup as _lookup  # noqa: E402
-from ..maps.sphere import dot as _dot, frame as _frame, reflect as _reflect, safe_normalize as _safe_normalize  # noqa: E402
-
 
 def fresnel(material, cos: Float[Array, "..."]) -> Float[Array, "... 3"]:
     """The material's Fresnel term at ``cos = v . h`` (h = n for smooth surfaces), times its tint."""
@@ -240,10 +244,8 @@ def sample_ggx_vndf(v_local: Float[Array, "... 3"], alpha, u: Float[Array, "... 
 
 def hammersley(n: int) -> _np.ndarray:
     """``n`` points of the 2-D Hammersley set ``((k + 1/2) / n, radical_inverse_2(k))``."""
-    from .camera import _radical_inverse_base2
-
     k = _np.arange(n)
-    return _np.stack([(k + 0.5) / n, _radical_inverse_base2(k)], axis=-1)
+    return _np.stack([(k + 0.5) / n, radical_inverse_base2(k)], axis=-1)
 
 
 def shade_ggx_reference(
@@ -316,8 +318,6 @@ def shade_ggx_fis(
     ``key``, default a fixed key), so what error remains is noise, not a pattern.
     Differentiable in the map, roughness and Fresnel.
     """
-    from ..lighting.specular import mip_sampler
-
     n, v = gbuf.normal, gbuf.view
     t, b = _frame(n)
     v_local = jnp.stack([_dot(v, t), _dot(v, b), _dot(v, n)], -1)
@@ -327,7 +327,7 @@ def shade_ggx_fis(
     shift = _jax.random.uniform(key, batch + (2,), n.dtype)
     alpha = material.roughness * material.roughness
     a2 = alpha * alpha
-    sample = mip_sampler(mip)
+    sample = _spec.mip_sampler(mip)
     size0 = mip.levels[0].size
     omega0 = 4.0 * _math.pi / (6.0 * size0 * size0)
     nv = jnp.clip(v_local[..., 2], 1e-4, 1.0)
@@ -354,12 +354,8 @@ def shade_ggx_fis(
 
 def _to_cube(env, size: int | None = None):
     """``env`` as a CubeMap (a LatLong of height H becomes faces of the power of two >= H/2)."""
-    from ..maps.cubemap import CubeMap
-
-    if isinstance(env, CubeMap):
+    if isinstance(env, _cm.CubeMap):
         return env
-    from ..maps.convert import to_cube
-
     if size is None:
         h = getattr(env, "height", 128)
         size = max(16, 1 << int(_np.ceil(_np.log2(max(h // 2, 1)))))
@@ -370,9 +366,7 @@ def _split_sum_base_size(env) -> int:
     """Face size of the prefiltered base: the power of two >= the lat-long height (a cube
     face of H texels has about the lat-long's texel angle at its centre and finer ones
     toward its corners), at least 32, at most 256; a CubeMap keeps its own size."""
-    from ..maps.cubemap import CubeMap
-
-    if isinstance(env, CubeMap):
+    if isinstance(env, _cm.CubeMap):
         return env.size
     h = int(getattr(env, "height", 128))
     return int(min(256, max(32, 1 << int(_np.ceil(_np.log2(max(h, 1)))))))
@@ -389,16 +383,14 @@ def prefilter_for_split_sum(env, size: int | None = None, **kwargs):
     it to :func:`shade_ggx_split_sum` (or ``render``) as ``prefiltered``; it is linear in
     the map, so gradients flow through it.
     """
-    from ..lighting.specular import prefilter_ggx, split_sum_levels
-
     cube = _to_cube(env, _split_sum_base_size(env) if size is None else size)
     if "roughness" not in kwargs and "num_levels" not in kwargs:
-        rough, sizes = split_sum_levels(cube.size)
+        rough, sizes = _spec.split_sum_levels(cube.size)
         kwargs.setdefault("roughness", rough)
         kwargs.setdefault("sizes", sizes)
     # 256 samples: within 0.1 point of 512 against Mitsuba (r = 0.1, 0.3, 0.6), half the time.
     kwargs.setdefault("samples", 256)
-    return prefilter_ggx(cube, **kwargs)
+    return _spec.prefilter_ggx(cube, **kwargs)
 
 
 _FRESNEL_NODES = 33
@@ -416,8 +408,6 @@ def shade_ggx_split_sum(env, gbuf, material, prefiltered=None, table=None, table
     table (``split_sum_table``) selects the classic ``F0 A + B`` instead, ``F0`` the
     material's Fresnel at normal incidence.
     """
-    from ..lighting import specular as _spec
-
     if prefiltered is None:
         prefiltered = prefilter_for_split_sum(env)
     if isinstance(prefiltered, SplitSpecular):
@@ -426,7 +416,7 @@ def shade_ggx_split_sum(env, gbuf, material, prefiltered=None, table=None, table
             spec = shade_ggx_fis(prefiltered.residual, gbuf, material, prefiltered.num_samples, key)
         else:
             if table is None:
-                table = jnp.asarray(_spec._fresnel_table_np(table_size, _FRESNEL_NODES, 8192, "separable"))
+                table = jnp.asarray(_spec.cached_split_sum_fresnel_table(table_size, _FRESNEL_NODES, 8192, "separable"))
             nodes = _spec.fresnel_nodes(table.shape[-1], gbuf.normal.dtype)
             spec = _spec.ggx_split_sum_fresnel(prefiltered.prefiltered, table, gbuf.normal, gbuf.view,
                                                material.roughness, fresnel(material, nodes)) * _front(gbuf)
@@ -438,7 +428,7 @@ def shade_ggx_split_sum(env, gbuf, material, prefiltered=None, table=None, table
         spec = _spec.ggx_split_sum(prefiltered, table, gbuf.normal, gbuf.view, material.roughness, f0)
         return spec * _front(gbuf)
     if table is None:
-        table = jnp.asarray(_spec._fresnel_table_np(table_size, _FRESNEL_NODES, 8192, "separable"))
+        table = jnp.asarray(_spec.cached_split_sum_fresnel_table(table_size, _FRESNEL_NODES, 8192, "separable"))
     nodes = _spec.fresnel_nodes(table.shape[-1], gbuf.normal.dtype)
     f_nodes = fresnel(material, nodes)
     spec = _spec.ggx_split_sum_fresnel(prefiltered, table, gbuf.normal, gbuf.view, material.roughness, f_nodes)
@@ -451,9 +441,6 @@ def shade_ggx_split_sum(env, gbuf, material, prefiltered=None, table=None, table
 
 def _texels(env):
     """Texel directions (T, 3), solid angles (T,), radiance (T, C) of a CubeMap or LatLong."""
-    from ..maps import cubemap as _cm
-    from ..maps import latlong as _ll
-
     if isinstance(env, _cm.CubeMap):
         s = env.size
         return (_cm.texel_directions(s).reshape(-1, 3), _cm.texel_solid_angles(s).reshape(-1),
@@ -487,21 +474,15 @@ def irradiance_quadrature(env, normals: Float[Array, "... 3"], chunk: int = 4096
 
 
 def irradiance_at(env, normals, method: str = "auto", order=None):
-    """``E(n) = int L(w) max(0, n . w) dw``: the lighting stage's ``irradiance`` when available.
+    """``E(n) = int L(w) max(0, n . w) dw``: the lighting stage's ``irradiance``.
 
     ``method``: ``"auto"``/``"sh"``/``"exact"`` are passed to
     ``envmap_jax.lighting.irradiance.irradiance``; ``"quadrature"`` is this module's
-    brute-force texel sum (also used for ``"auto"`` if the lighting stage is missing).
+    brute-force texel sum.
     """
     if method == "quadrature":
         return irradiance_quadrature(env, normals)
-    try:
-        from ..lighting.irradiance import irradiance
-    except ImportError:
-        if method != "auto":
-            raise
-        return irradiance_quadrature(env, normals)
-    return irradiance(env, normals, method=method, order=order)
+    return _irradiance(env, normals, method=method, order=order)
 
 
 def shade_diffuse(env, gbuf, material, irradiance_method: str = "auto", irradiance=None) -> Float[Array, "... C"]:
@@ -519,21 +500,26 @@ def shade_plastic(env, gbuf, material, method: str = "fast", irradiance_method: 
     dielectric Fresnel: the light the coat does not reflect reaches the Lambertian base
     (a single-scattering layering; inter-reflection inside the coat is neglected).
     """
-    spec = _specular(env, gbuf, material, method, num_samples, key, prefiltered, filter)
+    spec = shade_specular(env, gbuf, material, method, num_samples, key, prefiltered, filter)
     cos = jnp.clip(_dot(gbuf.normal, gbuf.view), 0.0, 1.0)
     trans = 1.0 - fresnel_dielectric(cos, material.eta)
     return spec + trans * shade_diffuse(env, gbuf, material, irradiance_method)
 
 
-def _is_zero(x) -> bool:
+def is_concrete_zero(x) -> bool:
+    """True when ``x`` is a concrete value that is zero everywhere; False for a traced value
+    (it cannot be decided while tracing, so callers take the general path)."""
     try:
         return bool(_np.all(_np.asarray(x) == 0))
     except Exception:  # traced value: cannot decide, take the general path
         return False
 
 
-def _specular(env, gbuf, material, method, num_samples, key, prefiltered, filter):
-    if method == "mirror" or (method in ("fast", "reference") and _is_zero(material.roughness)):
+def shade_specular(env, gbuf, material, method, num_samples, key, prefiltered, filter):
+    """The specular layer of :func:`shade`: ``"mirror"`` (also for a concrete zero
+    roughness), ``"reference"`` (:func:`shade_ggx_reference`) or ``"fast"``
+    (:func:`shade_ggx_split_sum`); arguments as :func:`shade`."""
+    if method == "mirror" or (method in ("fast", "reference") and is_concrete_zero(material.roughness)):
         return shade_mirror(env, gbuf, material, filter)
     if method == "reference":
         return shade_ggx_reference(env, gbuf, material, num_samples, key, filter=filter)
@@ -554,7 +540,7 @@ def shade(env, gbuf, material, method: str = "fast", irradiance_method: str = "a
         return shade_diffuse(env, gbuf, material, irradiance_method)
     if material.kind == "plastic":
         return shade_plastic(env, gbuf, material, method, irradiance_method, num_samples, key, prefiltered, filter)
-    return _specular(env, gbuf, material, method, num_samples, key, prefiltered, filter)
+    return shade_specular(env, gbuf, material, method, num_samples, key, prefiltered, filter)
 
 
 def background(env, gbuf, filter: str = "bilinear") -> Float[Array, "... C"]:
