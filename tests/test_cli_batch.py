@@ -89,3 +89,50 @@ def test_run_lets_a_bug_or_an_interrupt_stop_the_batch(tmp_path):
 
     with pytest.raises(KeyboardInterrupt):
         run_batch(items, boom, stream=io.StringIO())
+
+
+@pytest.mark.slow
+def test_fit_batch_end_to_end(tmp_path, capsys):
+    """``envmap-jax fit --batch DIR --out-dir OUT``: two small photos fitted in one process,
+    a corrupt one reported and skipped (exit 2 at the end, after the others), a second run
+    resumes and fits nothing again."""
+    import json
+
+    import numpy as np
+
+    from envmap_jax.cli import main
+    from envmap_jax.io import write_image
+    from envmap_jax.maps.procedural import default_sky
+    from envmap_jax.testing.photos import analytic_probe_photo
+
+    src = tmp_path / "probes"
+    src.mkdir()
+    sky = default_sky(sun_radiance=50.0)
+    circles = []
+    for i in range(2):
+        photo, view = analytic_probe_photo(sky, 32, 20.0, seed=i)
+        write_image(str(src / f"ball{i}.exr"), np.asarray(photo.linear))
+        circles.append(view.circle)
+    (src / "broken.exr").write_bytes(b"not an exr at all")
+    out = tmp_path / "maps"
+    sphere = ",".join(f"{v:.4f}" for v in circles[0])
+    argv = ["fit", "--batch", str(src), "--out-dir", str(out), "--size", "8", "--fov", "20", "--sphere", sphere]
+    assert main(argv) == 2
+    captured = capsys.readouterr()
+    assert "2 fitted, 0 skipped (already done), 1 failed" in captured.out
+    assert "broken.exr" in captured.out and "1 of 3 photos failed" in captured.err
+    for i in range(2):
+        rep = json.loads((out / f"ball{i}.json").read_text())
+        assert rep["outputs"]["map"] == str(out / f"ball{i}.exr") and (out / f"ball{i}.exr").exists()
+    assert not (out / "broken.exr").exists() and not list(out.glob(".*partial*"))
+    assert main(argv) == 2  # resumed: the finished ones are skipped, the broken one fails again
+    assert "0 fitted, 2 skipped (already done), 1 failed" in capsys.readouterr().out
+
+
+def test_fit_batch_flag_errors():
+    from envmap_jax.cli import main
+
+    assert main(["fit", "--batch", "somewhere"]) == 2  # no --out-dir
+    assert main(["fit", "a.jpg", "--batch", "d", "--out-dir", "o"]) == 2
+    assert main(["fit", "a.jpg"]) == 2  # no --out
+    assert main(["fit", "a.jpg", "--out", "x.exr", "--out-dir", "o"]) == 2

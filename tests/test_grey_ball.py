@@ -152,39 +152,67 @@ def two_balls():
 
 
 @pytest.mark.slow
-def test_grey_ball_recovers_a_clipped_sun_mitsuba(two_balls):
-    from envmap_jax.inverse import fit_probe
+def test_grey_ball_recovers_a_clipped_sun_mitsuba(two_balls, tmp_path):
+    """Through the command line: ``fit PHOTO --grey-ball CX,CY,R`` writes the map with the
+    sun's power solved from the grey ball, and the report says so."""
+    import json
+
+    from envmap_jax.cli import main
+    from envmap_jax.io import read_envmap, write_image
     from envmap_jax.maps.convert import to_cube
     from envmap_jax.maps.latlong import LatLong
     from envmap_jax.testing.metrics import rgb_angular_error
 
     photo, chrome, grey, sky, truth, exposure = two_balls
-    fov = 12.4
-    fit = fit_probe(photo, sphere=chrome, fov=fov, size=32)
-    view = ProbeView(photo.width, photo.height, SphereCircle(*chrome), fov)
-    lights = clipped_lights(view, photo, parse_ball("chrome"), fit.map.size)
-    rows = grey_ball_rows(view, photo, GreyBall(SphereCircle(*grey), 0.18))
-    gf = fit_clipped_powers(fit.map, lights, rows, 0.18)
+    png = tmp_path / "two_balls.png"
+    write_image(str(png), np.asarray(photo.linear, np.float32))  # sRGB-encoded to the same 8-bit codes
+    out, rep = tmp_path / "env.exr", tmp_path / "env.json"
+    argv = ["fit", str(png), "--out", str(out), "--report", str(rep), "--fov", "12.4", "--size", "32",
+            "--sphere", ",".join(f"{v:.4f}" for v in chrome), "--grey-ball", ",".join(f"{v:.4f}" for v in grey)]
+    assert main(argv) == 0
+    report = json.loads(rep.read_text())
+    record = report["details"]["clipped_lights"] if "details" in report else report["clipped_lights"]
+    fitted = read_envmap(str(out))
 
     sun = sky.lights[0]
     sun_dir = np.asarray(sun.direction) / np.linalg.norm(sun.direction)
-    est = max(gf.lights, key=lambda l: float(l.direction @ sun_dir))
+    est = max(record["lights"], key=lambda l: float(np.dot(l["direction"], sun_dir)))
     true_power = np.asarray(sun.power) * exposure  # the map is in the photo's units
-    ratio = est.power / true_power
+    ratio = np.asarray(est["power"]) / true_power
     normals = fibonacci_sphere(3000)
     normals = jnp.asarray(normals[normals[:, 2] > 0], jnp.float32)  # what the camera's side sees
     e_true = np.asarray(irradiance(to_cube(LatLong(jnp.asarray(truth, jnp.float32)), 64), normals, method="exact"))
-    err = {name: rgb_angular_error(np.asarray(irradiance(m, normals, method="exact"))[None], e_true[None])
-           for name, m in (("chrome", fit.map), ("grey", gf.map))}
-    print("sun power ratio", ratio, "bound ratio", est.lower_bound / true_power, "diffuse deg", err,
-          "grey chi2/N", gf.chi2_per_datum)
-    assert math.degrees(math.acos(min(1.0, float(est.direction @ sun_dir)))) < 2.0
-    assert est.source == "grey ball"
+    err = rgb_angular_error(np.asarray(irradiance(fitted, normals, method="exact"))[None], e_true[None])
+    print("sun power ratio", ratio, "bound ratio", np.asarray(est["power_lower_bound"]) / true_power,
+          "diffuse deg", err, "grey chi2/N", record["grey_ball"]["chi2_per_datum"])
+    assert math.degrees(math.acos(min(1.0, float(np.dot(est["direction"], sun_dir))))) < 2.0
+    assert est["power_from"] == "grey ball" and record["grey_ball"]["albedo"] == pytest.approx(0.18)
     assert np.all(np.abs(ratio - 1.0) < 0.25)  # measured 0.99
-    assert err["grey"] < 2.0  # measured 1.07 deg
-    assert err["chrome"] > 5.0  # measured 11.4 deg: the clipped sun is what the grey ball restores
+    assert err < 2.0  # measured 1.07 deg (the chrome ball alone: 11.4 deg)
+    # the chrome ball alone proves almost nothing of the sun's power: its bound is far below it
+    assert np.all(np.asarray(est["power_lower_bound"]) < 0.01 * true_power)  # measured 3.3e-4 of it
     # every bound is a true bound: no clipped light is claimed brighter than it can be shown to be
-    for light in lights:
-        nearest = max(sky.lights, key=lambda L: float(light.direction @ (np.asarray(L.direction) / np.linalg.norm(L.direction))))
-        assert np.all(light.lower_bound <= np.asarray(nearest.power) * exposure * 1.02)
-    assert "at least" in clipped_message(lights, grey=False) and "--grey-ball" in clipped_message(lights, grey=False)
+    for light in record["lights"]:
+        d = np.asarray(light["direction"])
+        nearest = max(sky.lights, key=lambda L: float(d @ (np.asarray(L.direction) / np.linalg.norm(L.direction))))
+        assert np.all(np.asarray(light["power_lower_bound"]) <= np.asarray(nearest.power) * exposure * 1.02)
+
+
+def test_fit_without_a_grey_ball_warns_of_a_clipped_light(capsys):
+    # An 8-bit orthographic photo of the analytic sky whose sun clips: the command's one
+    # warning line gives the bound and names the flag.
+    from envmap_jax.inverse import fit_probe
+    from envmap_jax.inverse.pipeline import FitWarning
+    from envmap_jax.maps.procedural import DiscLight, ProceduralSky
+    from envmap_jax.testing.photos import analytic_probe_photo
+
+    sun = DiscLight(np.array([0.3, 0.5, 0.81]) / np.linalg.norm([0.3, 0.5, 0.81]), 3.0, np.array([400.0, 380.0, 350.0]))
+    sky = ProceduralSky(np.array([0.3, 0.5, 1.0]), np.array([1.0, 1.05, 1.1]), np.array([0.9, 0.95, 1.0]), (sun,))
+    hdr, view = analytic_probe_photo(sky, 48, 20.0, noise=0.0)
+    lin = np.asarray(hdr.linear)
+    code = np.clip(lin / (2.0 * np.median(lin[lin > 0.1])), 0, 1)  # the sky at half scale, the sun far above
+    photo = photo_from_array((np.round(code * 255) / 255).astype(np.float32), hdr=False, response=1.0)
+    with pytest.warns(FitWarning, match=r"brightest light is clipped: its power is at least .*--grey-ball"):
+        fit = fit_probe(photo, sphere=tuple(view.circle), fov=20.0, size=8, uncertainty=False)
+    rec = fit.report.details["clipped_lights"]
+    assert rec["grey_ball"] is None and rec["lights"] and rec["lights"][0]["power_from"] == "lower bound"

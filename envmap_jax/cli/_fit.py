@@ -7,6 +7,8 @@ import json
 import math
 import os
 
+from ..errors import PhotoError
+from ._batch import plan_batch, run_batch, summary_table
 from ._common import OutputGroup, UsageError, check_memory, estimate_fit_bytes, finite_float, finite_floats, floats
 
 
@@ -129,13 +131,16 @@ def fit_config_from_args(args):
         raise UsageError(str(e)) from None
 
 
-def cmd_fit(args) -> int:
+def _fit_job(args, photo_paths: list[str], out: str, report_path: str | None, *, quiet: bool = False) -> str:
+    """One ``fit``: the photos (brackets, or views with ``--views``) to ``out`` and its side
+    outputs (and ``report_path``), all checked before any work and written as one group.
+    Returns the summary line."""
     import numpy as np
 
-    n_views = len(args.photos) if args.views else 1
-    std_path, resid_paths = _fit_side_paths(args.out, n_views)
+    n_views = len(photo_paths) if args.views else 1
+    std_path, resid_paths = _fit_side_paths(out, n_views)
     # Every output (derived ones included) checked before any work, written as one group.
-    group = OutputGroup(list(args.photos), [args.out, std_path, *resid_paths], texts=[args.report])
+    group = OutputGroup(list(photo_paths), [out, std_path, *resid_paths], texts=[report_path])
     if args.fov is not None and not (0.0 < args.fov < 180.0):
         raise UsageError(f"--fov must be in (0, 180) degrees, got {args.fov:g}")
     if args.rotations and not args.views:
@@ -155,15 +160,22 @@ def cmd_fit(args) -> int:
             raise UsageError("--exposures gives the exposure times of brackets of one view; --views estimates each "
                              "view's exposure")
         exposure_times = _positive_floats(args.exposures, "--exposures")
-        if len(exposure_times) != len(args.photos):
+        if len(exposure_times) != len(photo_paths):
             raise UsageError(f"--exposures needs one time (seconds) per photo: {len(exposure_times)} for "
-                             f"{len(args.photos)} photos")
+                             f"{len(photo_paths)} photos")
+    grey_ball = None
+    if args.grey_ball is not None:
+        if args.views or args.model != "cube":
+            raise UsageError("--grey-ball goes with one view (brackets or a single photo) and --model cube")
+        grey_ball = finite_floats(args.grey_ball, len(args.grey_ball.split(",")), "--grey-ball")
+        if len(grey_ball) not in (3, 4) or grey_ball[2] <= 0 or (len(grey_ball) == 4 and not 0 < grey_ball[3] <= 1):
+            raise UsageError(f"--grey-ball must be CX,CY,R or CX,CY,R,ALBEDO (R > 0, 0 < ALBEDO <= 1); got {args.grey_ball!r}")
     rotate = None
     if args.rotate is not None:
         rotate = finite_floats(args.rotate, 3, "--rotate")
     config = fit_config_from_args(args)
     rotations = _read_rotations(args.rotations, n_views) if args.rotations else None
-    photos = args.photos[0] if len(args.photos) == 1 else list(args.photos)
+    photos = photo_paths[0] if len(photo_paths) == 1 else list(photo_paths)
     enable_compile_cache()
 
     from ..inverse import fit_probe
@@ -172,7 +184,7 @@ def cmd_fit(args) -> int:
     from ..maps.sphere import rotation_matrix
 
     result = fit_probe(photos, config, sphere=sphere, fov=args.fov, exposure_times=exposure_times, views=args.views,
-                       rotations=rotations)
+                       rotations=rotations, grey_ball=grey_ball)
     env, std = result.map, result.uncertainty
     report = result.report.to_dict()
     if rotate is not None:
@@ -185,26 +197,52 @@ def cmd_fit(args) -> int:
                                     "(yaw, pitch, roll in degrees; camera-to-world)")
         report["rotate"] = {"yaw_pitch_roll_deg": list(rotate), "matrix": r.tolist()}
     with group:
-        write_envmap(group.temp(args.out), env, protect=args.photos)
-        written = {"map": args.out}
+        write_envmap(group.temp(out), env, protect=photo_paths)
+        written = {"map": out}
         if std is not None:
-            write_envmap(group.temp(std_path), std, protect=args.photos)
+            write_envmap(group.temp(std_path), std, protect=photo_paths)
             written["uncertainty"] = std_path
         else:
             group.drop(std_path)
         residuals = result.residual if isinstance(result.residual, list) else [result.residual]
         for path, img in zip(resid_paths, residuals):
-            write_image(group.temp(path), np.nan_to_num(np.asarray(img), nan=0.0), protect=args.photos)
+            write_image(group.temp(path), np.nan_to_num(np.asarray(img), nan=0.0), protect=photo_paths)
         written["residual"] = resid_paths if args.views else resid_paths[0]
         report["outputs"] = written
-        if args.report:
-            group.write_text(args.report, json.dumps(report, indent=2, default=str))
+        if report_path:
+            group.write_text(report_path, json.dumps(report, indent=2, default=str))
         group.commit()
     sph = report.get("sphere", {})
     extra = "" if std is not None else f" (no uncertainty map: {report['uncertainty']['method']})"
-    print(f"wrote {args.out} (face {env.size}), "
-          + ", ".join(p for p in [written.get("uncertainty")] + resid_paths if p) + extra
-          + (f"; sphere {sph}" if sph else ""))
+    line = (f"wrote {out} (face {env.size}), " + ", ".join(p for p in [written.get("uncertainty")] + resid_paths if p)
+            + extra + (f"; sphere {sph}" if sph else ""))
+    if not quiet:
+        print(line)
+    return f"face {env.size}"
+
+
+def cmd_fit(args) -> int:
+    if args.batch is None:
+        if not args.photos or args.out is None:
+            raise UsageError("fit needs PHOTO [PHOTO ...] --out ENV, or --batch DIR --out-dir OUT")
+        if args.out_dir is not None:
+            raise UsageError("--out-dir goes with --batch DIR")
+        _fit_job(args, list(args.photos), args.out, args.report)
+        return 0
+    # --batch: every photo of a folder, one fit each, in this one process.
+    if args.photos or args.out is not None or args.report is not None:
+        raise UsageError("--batch DIR takes no PHOTO, --out or --report: each photo's map and report go to --out-dir")
+    if args.out_dir is None:
+        raise UsageError("--batch DIR needs --out-dir OUT")
+    if args.views or args.exposures is not None or args.rotations is not None:
+        raise UsageError("--batch fits each photo on its own: --views, --exposures and --rotations do not apply")
+    items = plan_batch(args.batch, args.out_dir)
+    fit_config_from_args(args)  # the flags checked once, before the first photo
+    outcomes = run_batch(items, lambda it: _fit_job(args, [str(it.photo)], str(it.out), str(it.report), quiet=True))
+    print(summary_table(outcomes))
+    failed = [o for o in outcomes if o.status == "failed"]
+    if failed:
+        raise PhotoError(f"{len(failed)} of {len(outcomes)} photos failed (see the table above); the others were fitted")
     return 0
 
 
@@ -213,8 +251,15 @@ def add_fit_parser(sub) -> None:
                        epilog="Compiled programs are kept in $XDG_CACHE_HOME/envmap_jax/xla (default "
                               "~/.cache/envmap_jax/xla) so later calls skip compilation; "
                               "ENVMAP_JAX_COMPILE_CACHE=0 switches that off.")
-    s.add_argument("photos", nargs="+")
-    s.add_argument("--out", required=True)
+    s.add_argument("photos", nargs="*", metavar="PHOTO")
+    s.add_argument("--out", default=None, metavar="ENV", help="the map (required unless --batch)")
+    s.add_argument("--batch", default=None, metavar="DIR",
+                   help="fit every photo in DIR (one view each) in this one process: OUT/<name>.exr and .json; "
+                        "resumable (finished photos are skipped), a bad photo is reported and skipped")
+    s.add_argument("--out-dir", default=None, metavar="OUT", help="with --batch: the folder of the outputs")
+    s.add_argument("--grey-ball", default=None, metavar="CX,CY,R[,ALBEDO]",
+                   help="a diffuse ball in the same photo (albedo 0.18 unless given): the power of the lights the "
+                        "chrome ball clips is solved from its shading")
     s.add_argument("--size", default="auto")
     s.add_argument("--sphere", default="auto", metavar="CX,CY,R")
     g = s.add_mutually_exclusive_group()

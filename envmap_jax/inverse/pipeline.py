@@ -41,7 +41,8 @@ from .multiview import fit_views
 from .operator import apply_operator, probe_operator
 from .parametric import cube_size_for, describe, fit_parametric, render_parametric, select_parametric
 from .parametric import to_cube as parametric_cube
-from .photo import Photo, downsample_photo, load_photo, merge_brackets
+from .grey_ball import GreyBall, clipped_lights, clipped_message, fit_clipped_powers, grey_ball_rows
+from .photo import BracketMerge, Photo, downsample_photo, load_photo, merge_exposures
 from .problem import Problem, make_problem
 from .report import FaceChoice, FaceLevel, FitReport, PriorWeightChoice, ResidualSummary, SolveSummary
 from .resolution import choose_cube_size, glossy_face_size, texel_window
@@ -88,24 +89,19 @@ def load_photos(photos, config: FitConfig) -> list[Photo]:
     return out
 
 
-def one_view(loaded: list[Photo], exposure_times=None) -> Photo:
+def one_view(loaded: list[Photo], exposure_times=None) -> tuple[Photo, BracketMerge | None]:
     """The photo of one view: the only one, or the brackets merged
-    (:func:`~.photo.merge_brackets`, ``exposure_times`` in seconds when the photos carry
-    none)."""
-    if len({ph.linear.shape for ph in loaded}) > 1:
-        raise PhotoError(
-            "photos of different sizes cannot be merged as brackets of one view: "
-            + ", ".join(f"{ph.source} is {ph.width}x{ph.height}" for ph in loaded)
-            + " (separate views of the ball: views=True, or --views)"
-        )
+    (:func:`~.photo.merge_exposures`: registered onto one outline when their sizes differ,
+    exposure times given, from EXIF when it fits the pixels, else measured; the camera's
+    response recovered), and the merge's record (None for a single photo)."""
     if len(loaded) == 1:
         if exposure_times is not None and len(list(exposure_times)) != 1:
             raise PhotoError(f"{len(list(exposure_times))} exposure times for 1 photo")
-        return loaded[0]
-    photo = merge_brackets(loaded, exposure_times)
-    if bool(np.all(np.asarray(photo.clipped))):
-        raise PhotoError(f"every pixel of {photo.source} is clipped: there is nothing to fit (use a shorter exposure)")
-    return photo
+        return loaded[0], None
+    merged = merge_exposures(loaded, exposure_times)
+    if bool(np.all(np.asarray(merged.photo.clipped))):
+        raise PhotoError(f"every pixel of {merged.photo.source} is clipped: there is nothing to fit (use a shorter exposure)")
+    return merged.photo, merged
 
 
 # --------------------------------------------------------------------------------------
@@ -159,7 +155,9 @@ def locate(photo: Photo, sphere, fov, orthographic, rotation, max_radius: int, *
     rim = None if detection is None else np.asarray(detection.rim, np.float64) * sc
     view = ProbeView(int(work.width), int(work.height), wcircle, None if orthographic else float(fov), rim,
                      None if rotation is None else np.asarray(rotation, np.float64))
-    camera = "orthographic" if orthographic else f"perspective fov {float(fov):.4g} deg ({fov_source})"
+    why = photo.camera_reason
+    camera = (f"orthographic ({why})" if why and fov is None else "orthographic") if orthographic \
+        else f"perspective fov {float(fov):.4g} deg ({fov_source})"
     return Located(work, view, {**sph, "working_downsample": factor, "photo_size": [photo.width, photo.height]},
                    camera, factor, detection)
 
@@ -364,9 +362,49 @@ def _prior_weight_choice(value, rule, curve, config: FitConfig, found: list) -> 
     return PriorWeightChoice(value, rule, at_floor, curve, at_ceiling)
 
 
+def _clipped_lights(cube: CubeMap, loc: Located, ball: Ball, size: int, grey: GreyBall | None,
+                    found: list) -> tuple[CubeMap, dict | None]:
+    """The lights the chrome ball clips (:func:`~.grey_ball.clipped_lights`): with a grey
+    ball, their power solved from its shading and put back into ``cube``; without, their
+    lower bounds, and a warning. Returns the map and the report's record (None when nothing
+    on the ball is clipped and there is no grey ball)."""
+    if ball.roughness > 0:
+        if grey is not None:
+            raise MaterialError("a grey ball is fitted beside a smooth (mirror or chrome) ball; "
+                                f"ball {ball.name!r} has roughness {ball.roughness:g}")
+        return cube, None  # a glossy lobe spreads a clipped light: no per-pixel bound holds
+    lights = clipped_lights(loc.view, loc.work, ball, size)
+    if grey is None:
+        if lights:
+            _warn(found, clipped_message(lights, grey=False))
+            return cube, {"lights": [l.to_dict() for l in lights], "grey_ball": None}
+        return cube, None
+    sc = 1.0 / loc.factor
+    g = GreyBall(SphereCircle(grey.circle.cx * sc, grey.circle.cy * sc, grey.circle.r * sc), grey.albedo)
+    rows = grey_ball_rows(loc.view, loc.work, g)
+    record = {"circle": [grey.circle.cx, grey.circle.cy, grey.circle.r], "albedo": grey.albedo,
+              "pixels": int(rows.value.shape[0])}
+    if not lights:
+        return cube, {"lights": [], "grey_ball": {**record, "note": "nothing on the chrome ball is clipped"}}
+    gf = fit_clipped_powers(cube, lights, rows, g.albedo)
+    record.update(chi2_per_datum=gf.chi2_per_datum, message=clipped_message(gf.lights, grey=True))
+    return gf.map, {"lights": [l.to_dict() for l in gf.lights], "grey_ball": record}
+
+
+def _as_grey_ball(grey) -> GreyBall | None:
+    """``grey_ball`` as given to :func:`fit_probe`: None, a :class:`~.grey_ball.GreyBall`, or
+    ``(cx, cy, r)`` / ``(cx, cy, r, albedo)`` pixels."""
+    if grey is None or isinstance(grey, GreyBall):
+        return grey
+    vals = tuple(float(v) for v in grey)
+    if len(vals) not in (3, 4) or not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"grey_ball must be (cx, cy, r) or (cx, cy, r, albedo); got {grey!r}")
+    return GreyBall(SphereCircle(*vals[:3]), *vals[3:])
+
+
 def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float | None = None,
               exposure_times=None, rotation=None, views: bool = False, rotations=None, exposures=None,
-              **overrides) -> FitResult:
+              grey_ball=None, **overrides) -> FitResult:
     """An HDR environment map from photos of a shiny ball.
 
     Arguments:
@@ -381,6 +419,11 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
         fov: vertical field of view in degrees (perspective); None: the photo's EXIF,
             else orthographic (``config.orthographic`` forces either).
         rotation: (3, 3) camera-to-map rotation of a single view (None: the camera frame).
+        grey_ball: a diffuse ball in the same photo (:class:`~.grey_ball.GreyBall`, or
+            ``(cx, cy, r[, albedo])`` pixels, albedo 0.18 by default): the power of every
+            light the chrome ball clips is then solved from its shading
+            (:mod:`.grey_ball`). Without one, a clipped light is reported (and warned) as a
+            lower bound on its power.
 
     Returns:
         :class:`FitResult`: the map (cube, linear radiance in the photo's units; frame
@@ -396,11 +439,14 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
     found: list[str] = []
     loaded = load_photos(photos, cfg)
     ball = parse_ball(cfg.ball)
+    if grey_ball is not None and (views or cfg.model != "cube"):
+        raise ValueError("a grey ball is fitted with one view and model='cube'")
     if views:
         return _fit_several_views(loaded, ball, cfg, sphere, fov, rotations, exposures, t_start, found)
     if rotations is not None or exposures is not None:
         raise ValueError("rotations and exposures describe separate views: pass views=True (brackets share one view)")
-    photo = one_view(loaded, exposure_times)
+    photo, merged = one_view(loaded, exposure_times)
+    grey = _as_grey_ball(grey_ball)
 
     # Locate (a rough ball limits the working resolution before anything is sampled).
     rough0 = ball.roughness if cfg.roughness is None else (0.0 if cfg.roughness == "fit" else float(cfg.roughness))
@@ -424,6 +470,8 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
     t_prep = time.perf_counter()
     details: dict = {"model": {"working_downsample": loc.factor, "ball_pixels": int(pix.size),
                                "clipped_fraction": float(cen0.mean()), "solver": cfg.solver}}
+    if merged is not None:
+        details["brackets"] = merged.to_dict()
 
     if cfg.model == "sh":
         # The texel window of the noise model: the face of 8 pixels per texel.
@@ -453,6 +501,7 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
         std, method = (None, None)
         if cfg.uncertainty:
             std, method = posterior_std(fit.problem, fit.cube, fit.prior_weight, loss=loss, delta=cfg.delta)
+        cube, details["clipped_lights"] = _clipped_lights(cube, loc, ball, face.size, grey, found)
         model_val = np.asarray(apply_operator(search.problem.op, fit.cube.faces))
         pw = _prior_weight_choice(fit.prior_weight, fit.rule, fit.gcv, cfg, found)
         solve = SolveSummary(int(fit.steps), int(fit.solves), bool(fit.converged), tuple(fit.history))
