@@ -16,6 +16,7 @@ Modules, each depending only on those listed before it (and on ``maps``, ``light
   exposure against a reference map), ``parametric`` (SH plus spherical-Gaussian lights);
 * ``solve`` (``fit_map``: one map at a fixed or chosen prior weight);
 * ``multiview`` (``fit_views``: several views in one map);
+* ``grey_ball`` (clipped lights: their bounds, and their power from a grey ball);
 * ``pipeline`` (``fit_probe``: photos -> map, uncertainty, report).
 
 ``config`` (:class:`FitConfig`, the defaults of every layer) and ``report``
@@ -23,6 +24,27 @@ Modules, each depending only on those listed before it (and on ``maps``, ``light
 """
 
 from .alignment import ViewOverlapError as ViewOverlapError
+from .detect import Ellipse as Ellipse
+from .detect import fit_ellipse as fit_ellipse
+from .detect import score_circles as score_circles
+from .grey_ball import ClippedLight as ClippedLight
+from .grey_ball import GreyBall as GreyBall
+from .grey_ball import GreyBallFit as GreyBallFit
+from .grey_ball import clipped_lights as clipped_lights
+from .grey_ball import fit_clipped_powers as fit_clipped_powers
+from .grey_ball import grey_ball_rows as grey_ball_rows
+from .noise import NoiseEstimate as NoiseEstimate
+from .noise import estimate_photo_noise as estimate_photo_noise
+from .photo import BracketMerge as BracketMerge
+from .photo import CameraChoice as CameraChoice
+from .photo import ClippedLightBound as ClippedLightBound
+from .photo import camera_from_exif as camera_from_exif
+from .photo import clipped_light_bound as clipped_light_bound
+from .photo import merge_exposures as merge_exposures
+from .registration import BracketRegistration as BracketRegistration
+from .registration import locate_brackets as locate_brackets
+from .response import CameraResponse as CameraResponse
+from .response import recover_response as recover_response
 from .config import FitConfig as FitConfig
 from .alignment import estimate_rotation as estimate_rotation
 from .alignment import refine_rotation as refine_rotation
@@ -81,6 +103,7 @@ from .solvers import RelativeCG as RelativeCG
 from .uncertainty import posterior_std as posterior_std
 
 __all__ = [
+    "Ellipse", "fit_ellipse", "score_circles", "ClippedLight", "GreyBall", "GreyBallFit", "clipped_lights", "fit_clipped_powers", "grey_ball_rows", "NoiseEstimate", "estimate_photo_noise", "BracketMerge", "CameraChoice", "ClippedLightBound", "camera_from_exif", "clipped_light_bound", "merge_exposures", "BracketRegistration", "locate_brackets", "CameraResponse", "recover_response",
     "Ball", "FitConfig", "FitReport", "FitResult", "MapFit", "MultiViewFit", "ParametricEnv", "ParametricFit", "ParametricSelection", "Photo",
     "Problem", "ProbeData", "ProbeOperator", "ProbeSamples", "ProbeView", "RelativeCG", "RoughnessFit",
     "SphereCircle", "SphereDetection", "ViewOverlapError", "apply_operator", "ball_samples", "check_rotation",
