@@ -18,7 +18,7 @@
 # the skybox, a dynamic cube map (a scene seen from a point, used as the light of a mirror
 # sphere), and the gradient of a rendered image with respect to every texel of the map.
 #
-# **Conventions** (DESIGN.md). World frame right-handed, +Y up. A direction `w` means
+# **Conventions** (docs/conventions.md). World frame right-handed, +Y up. A direction `w` means
 # "light arriving from `w`", `L(w)` is the radiance seen looking along `w`. Cube faces are in
 # OpenGL order +X, −X, +Y, −Y, +Z, −Z and a direction picks its face and texel exactly as
 # GLSL's `samplerCube`. A surface point with normal `n` seen along `−v` reflects the

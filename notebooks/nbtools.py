@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-# ../shared/data beside the repository (DESIGN.md): notebooks fall back to built-in
+# ../shared/data beside the repository (docs/conventions.md): notebooks fall back to built-in
 # procedural data when it is absent, and say so.
 # ENVMAP_NB_DATA overrides it (e.g. a missing folder, to exercise the fallbacks).
 DATA = Path(os.environ.get("ENVMAP_NB_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")

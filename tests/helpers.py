@@ -11,7 +11,7 @@ import numpy as np
 from envmap_jax.maps import cubemap as _cube
 
 
-# OpenGL cube-map face table (DESIGN.md): face -> (major axis, sign, sc, tc) with sc, tc
+# OpenGL cube-map face table (docs/conventions.md): face -> (major axis, sign, sc, tc) with sc, tc
 # given as (axis, sign) of the direction components.
 _GL_TABLE = {
     0: (0, +1, (2, -1), (1, -1)),  # +X: sc = -z, tc = -y

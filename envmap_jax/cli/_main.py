@@ -1,4 +1,4 @@
-"""The ``envmap-jax`` command (DESIGN.md's stable contract).
+"""The ``envmap-jax`` command: its stable contract (README.md; conventions in docs/conventions.md).
 
     envmap-jax info FILE [--json]
     envmap-jax convert IN OUT --to {latlong,cube,faces,cross-h,cross-v,strip,angular,mirrorball}
@@ -9,12 +9,14 @@
     envmap-jax irradiance ENV OUT [--method {auto,sh,exact}] [--order L] [--size N] [--sh-json F]
                [--convention NAME] [--nonfinite error|replace]
     envmap-jax fit PHOTO [PHOTO ...] --out ENV [--size N|auto] [--sphere CX,CY,R|auto]
-               [--fov DEG | --orthographic] [--ball SPEC] [--report F]
+               [--fov DEG | --orthographic] [--ball SPEC] [--report F] [--exposures T1,T2,...]
+               [--grey-ball CX,CY,R[,ALBEDO]] [--rotate YAW,PITCH,ROLL]
                [--roughness R|fit] [--model cube|sh] [--sh-order L|auto] [--lights K|auto]
                [--views [--rotations F.json]] [--loss ...] [--prior-weight ...]
                (also writes ENV's stem + .uncertainty and .residual.exr; several PHOTOs are
                exposure brackets of one view, or with --views separate views of the ball:
                then .residual.viewI.exr per view and CX,CY,R;CX,CY,R;... per view)
+    envmap-jax fit --batch DIR --out-dir OUT [single-photo flags]
     envmap-jax demo [--out DIR]
 
 Every command exits with status 2 and one line on stderr for bad input (usage errors
