@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-BENCHES = ("lookup", "irradiance", "render", "fit", "fit_mitsuba", "fit_views")
+BENCHES = ("lookup", "convert", "irradiance", "render", "fit", "fit_mitsuba", "fit_views", "fit_real")
 
 
 def _machine() -> str:
