@@ -54,14 +54,14 @@ def read_hdr(path: Path) -> np.ndarray:
 def reference_latlong(img: np.ndarray, normals: np.ndarray, factor: int = 4, keep: int = 4096) -> np.ndarray:
     img = img.astype(np.float64)
     h, w, c = img.shape
-    dirs = ll._texel_grid_np(h, w)
-    power = img * ll._solid_angles_np(h, w)[..., None]
+    dirs = ll.texel_grid64(h, w)
+    power = img * ll.solid_angles64(h, w)[..., None]
     lum = (img @ [0.2126, 0.7152, 0.0722]).reshape(-1)
     bright = np.zeros(h * w, bool)
     bright[np.argsort(-lum)[:keep]] = True
     bright = bright.reshape(h, w)
     rest = np.where(bright[..., None], 0.0, power).reshape(h // factor, factor, w // factor, factor, c).sum(axis=(1, 3))
-    d = np.concatenate([dirs[bright], ll._texel_grid_np(h // factor, w // factor).reshape(-1, 3)])
+    d = np.concatenate([dirs[bright], ll.texel_grid64(h // factor, w // factor).reshape(-1, 3)])
     p = np.concatenate([power[bright], rest.reshape(-1, c)])
     out = np.zeros((normals.shape[0], c))
     for s in range(0, d.shape[0], 8192):
@@ -71,8 +71,8 @@ def reference_latlong(img: np.ndarray, normals: np.ndarray, factor: int = 4, kee
 
 def reference_cube(faces: np.ndarray, normals: np.ndarray) -> np.ndarray:
     size = faces.shape[1]
-    d = cm._texel_grid_np(size).reshape(-1, 3)
-    p = faces.reshape(-1, faces.shape[-1]).astype(np.float64) * cm._solid_angles_np(size).reshape(-1, 1)
+    d = cm.texel_grid64(size).reshape(-1, 3)
+    p = faces.reshape(-1, faces.shape[-1]).astype(np.float64) * cm.solid_angles64(size).reshape(-1, 1)
     out = np.zeros((normals.shape[0], p.shape[1]))
     for s in range(0, d.shape[0], 8192):
         out += np.maximum(normals @ d[s : s + 8192].T, 0.0) @ p[s : s + 8192]
@@ -204,7 +204,7 @@ def main():
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    normals_np = cm._texel_grid_np(16).reshape(-1, 3)
+    normals_np = cm.texel_grid64(16).reshape(-1, 3)
     print("| map | method | detail | time (ms) | compile (s) | mean err (%) | max err (%) |")
     print("|---|---|---|---|---|---|---|")
     rows = []

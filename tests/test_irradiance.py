@@ -44,8 +44,8 @@ def _exact_latlong_np(img, normals, factor=1, keep_bright=0):
     exact at full resolution (a sun keeps its exact direction and power)."""
     img = img.astype(np.float64)
     h, w, c = img.shape
-    dirs = ll._texel_grid_np(h, w)
-    power = img * ll._solid_angles_np(h, w)[..., None]
+    dirs = ll.texel_grid64(h, w)
+    power = img * ll.solid_angles64(h, w)[..., None]
     lum = (img @ [0.2126, 0.7152, 0.0722]).reshape(-1)
     bright = np.zeros(h * w, bool)
     if keep_bright:
@@ -53,7 +53,7 @@ def _exact_latlong_np(img, normals, factor=1, keep_bright=0):
     bright = bright.reshape(h, w)
     rest = np.where(bright[..., None], 0.0, power)
     rest = rest.reshape(h // factor, factor, w // factor, factor, c).sum(axis=(1, 3)).reshape(-1, c)
-    d = np.concatenate([dirs[bright], ll._texel_grid_np(h // factor, w // factor).reshape(-1, 3)])
+    d = np.concatenate([dirs[bright], ll.texel_grid64(h // factor, w // factor).reshape(-1, 3)])
     p = np.concatenate([power[bright], rest])
     out = np.zeros((normals.shape[0], c))
     for s in range(0, d.shape[0], 16384):
@@ -136,8 +136,8 @@ def test_one_directional_light_at_order2():
     faces = np.zeros((6, size, size, 1), np.float32)
     faces[4, 5, 9, 0] = 1000.0
     env = CubeMap(jnp.asarray(faces))
-    d = cm._texel_grid_np(size)[4, 5, 9]
-    power = 1000.0 * cm._solid_angles_np(size)[4, 5, 9]
+    d = cm.texel_grid64(size)[4, 5, 9]
+    power = 1000.0 * cm.solid_angles64(size)[4, 5, 9]
     normals = fibonacci_sphere(200_000)
     e = np.asarray(lt.irradiance(env, jnp.asarray(normals, jnp.float32), method="sh", order=2))[:, 0]
     exact = power * np.maximum(normals @ d, 0.0)
@@ -179,8 +179,8 @@ def test_nonneg_window_keeps_sun_irradiance_nonnegative(order):
 def test_exact_matches_float64_bruteforce_cube_and_latlong():
     sky = procedural_sky(16)
     n = fibonacci_sphere(100)
-    dirs = cm._texel_grid_np(16).reshape(-1, 3)
-    p = np.asarray(sky.faces, np.float64).reshape(-1, 3) * cm._solid_angles_np(16).reshape(-1, 1)
+    dirs = cm.texel_grid64(16).reshape(-1, 3)
+    p = np.asarray(sky.faces, np.float64).reshape(-1, 3) * cm.solid_angles64(16).reshape(-1, 1)
     ref = np.maximum(n @ dirs.T, 0) @ p
     got = np.asarray(lt.irradiance_exact(sky, jnp.asarray(n, jnp.float32), max_elements=4096, texel_block=256))
     np.testing.assert_allclose(got, ref, rtol=1e-5)
@@ -191,8 +191,8 @@ def test_exact_matches_float64_bruteforce_cube_and_latlong():
 
 def test_float32_exact_with_3e5_sun_matches_float64():
     size = 512
-    dirs = cm._texel_grid_np(size).reshape(-1, 3)
-    omega = cm._solid_angles_np(size).reshape(-1)
+    dirs = cm.texel_grid64(size).reshape(-1, 3)
+    omega = cm.solid_angles64(size).reshape(-1)
     vals = np.stack([1.0 + 0.5 * dirs[:, 1], 0.7 + 0.2 * dirs[:, 0] ** 2, 0.4 + 0.1 * dirs[:, 2]], axis=-1)
     sun = np.array([0.4, 0.7, 0.3]) / np.linalg.norm([0.4, 0.7, 0.3])
     vals[np.argsort(-(dirs @ sun))[:4]] = 3.0e5
@@ -221,7 +221,7 @@ def test_sh_order2_vs_exact_on_real_maps_without_sun(path):
     if path is None:
         pytest.skip(f"real maps not found under {DATA}")
     img = _read_hdr(path)
-    normals = cm._texel_grid_np(16).reshape(-1, 3)
+    normals = cm.texel_grid64(16).reshape(-1, 3)
     factor = 1 if img.shape[0] <= 256 else 4
     ref = _exact_latlong_np(img, normals, factor=factor, keep_bright=4096 if factor > 1 else 0)
     e = np.asarray(lt.irradiance(LatLong(jnp.asarray(img)), jnp.asarray(normals, jnp.float32), method="sh", order=2))
@@ -234,7 +234,7 @@ def test_ennis_window_breaks_order2_but_not_auto():
     if not path.exists():
         pytest.skip(f"{path} not found")
     img = _read_hdr(path)
-    normals = cm._texel_grid_np(16).reshape(-1, 3)
+    normals = cm.texel_grid64(16).reshape(-1, 3)
     ref = _exact_latlong_np(img, normals)
     env = LatLong(jnp.asarray(img))
     n32 = jnp.asarray(normals, jnp.float32)
@@ -248,7 +248,7 @@ def test_ennis_window_breaks_order2_but_not_auto():
 def test_auto_vs_exact_on_all_polyhaven_maps():
     if len(POLYHAVEN) < 10:
         pytest.skip(f"the ten Poly Haven maps are not under {DATA / 'polyhaven_1k'}")
-    normals = cm._texel_grid_np(16).reshape(-1, 3)
+    normals = cm.texel_grid64(16).reshape(-1, 3)
     n32 = jnp.asarray(normals, jnp.float32)
     worst = {}
     for path in POLYHAVEN:

@@ -15,17 +15,17 @@ from envmap_jax.maps.sphere import fibonacci_sphere
 
 
 def _sun_map(size=32, sun_texel=(2, 7, 11), radiance=3e5):
-    d = cm._texel_grid_np(size)
+    d = cm.texel_grid64(size)
     sky = np.stack([0.5 + 0.3 * d[..., 1], 0.4 + 0.1 * d[..., 0], 0.3 + 0.05 * d[..., 2]], axis=-1)
     sky[sun_texel] = radiance
-    return sky.astype(np.float32), d[sun_texel], radiance * cm._solid_angles_np(size)[sun_texel]
+    return sky.astype(np.float32), d[sun_texel], radiance * cm.solid_angles64(size)[sun_texel]
 
 
 def test_median_cut_finds_the_sun_and_preserves_energy():
     faces, sun_dir, sun_power = _sun_map()
     env = CubeMap(jnp.asarray(faces))
     lights = lt.extract_lights(env, 32)
-    total = (faces.reshape(-1, 3).astype(np.float64) * cm._solid_angles_np(32).reshape(-1, 1)).sum(0)
+    total = (faces.reshape(-1, 3).astype(np.float64) * cm.solid_angles64(32).reshape(-1, 1)).sum(0)
     np.testing.assert_allclose(np.asarray(lt.lights_power(lights)), total, rtol=1e-5)
     dirs = np.asarray(lights.directions)
     k = int(np.argmax(dirs @ sun_dir))
@@ -79,6 +79,6 @@ def test_extracted_intensities_are_differentiable():
     labels = lt.median_cut_regions(env, 8)
     labels_fixed = lambda f: lt.lights_power(lt.lights_from_regions(CubeMap(f), labels)).sum()  # noqa: E731
     g = jax.grad(labels_fixed)(jnp.asarray(faces))
-    omega = cm._solid_angles_np(8)[..., None]
+    omega = cm.solid_angles64(8)[..., None]
     np.testing.assert_allclose(np.asarray(g), np.broadcast_to(omega, faces.shape), rtol=1e-5)
     assert lights.num_lights == 8

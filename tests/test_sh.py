@@ -110,7 +110,7 @@ def _smooth_field(w):
 
 def test_rotate_map_then_project_equals_project_then_rotate():
     size = 48
-    dirs = cm._texel_grid_np(size)
+    dirs = cm.texel_grid64(size)
     r = np.asarray(rotation_matrix(50.0, 20.0, -35.0), np.float64)
     base = CubeMap(jnp.asarray(_smooth_field(dirs), jnp.float32))
     # The rotated map L'(w) = L(R^T w), evaluated analytically at the texel centres.
@@ -162,8 +162,8 @@ def test_nonneg_window_makes_irradiance_kernel_nonnegative(order):
 
 def test_float32_projection_with_3e5_sun_matches_float64():
     size = 512
-    dirs = cm._texel_grid_np(size)
-    omega = cm._solid_angles_np(size)
+    dirs = cm.texel_grid64(size)
+    omega = cm.solid_angles64(size)
     sky = np.stack([1.0 + 0.5 * dirs[..., 1], 0.8 + 0.2 * dirs[..., 0] ** 2, 0.6 + 0.1 * dirs[..., 2]], axis=-1)
     sun = np.array([0.4, 0.7, 0.3]) / np.linalg.norm([0.4, 0.7, 0.3])
     flat = sky.reshape(-1, 3)

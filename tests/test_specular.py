@@ -15,8 +15,8 @@ from envmap_jax.maps.procedural import default_sky
 
 def _brute_prefilter(faces, r_dir, roughness, weight="smith"):
     size = faces.shape[1]
-    w = cm._texel_grid_np(size).reshape(-1, 3)
-    om = cm._solid_angles_np(size).reshape(-1)
+    w = cm.texel_grid64(size).reshape(-1, 3)
+    om = cm.solid_angles64(size).reshape(-1)
     a2 = roughness**4
     h = w + r_dir
     h /= np.linalg.norm(h, axis=1, keepdims=True)
@@ -51,7 +51,7 @@ def test_prefilter_matches_bruteforce_lobe_integral(lamp_sky):
         # Compare at the level's texel centres (between them bilinear interpolation of a
         # 4x4 face adds its own error, a resolution choice).
         size = mip.levels[k].size
-        centres = cm._texel_grid_np(size).reshape(-1, 3)
+        centres = cm.texel_grid64(size).reshape(-1, 3)
         pick = rng.choice(centres.shape[0], 8, replace=False)
         vals = np.asarray(mip.levels[k].faces).reshape(-1, 3)[pick]
         ref = np.array([_brute_prefilter(faces, d, r) for d in centres[pick]])
