@@ -1,7 +1,7 @@
 """Cube maps: face selection, texel directions and solid angles, seamless bilinear lookup,
 area-correct mip chains and level-of-detail (trilinear) lookup.
 
-Convention (DESIGN.md, = OpenGL ``samplerCube``, nvdiffrast, Filament): faces in the
+Convention (docs/conventions.md, = OpenGL ``samplerCube``, nvdiffrast, Filament): faces in the
 order +X, -X, +Y, -Y, +Z, -Z. A direction ``d`` picks the face of its largest component
 (ties go to X before Y before Z) and the face coordinates
 

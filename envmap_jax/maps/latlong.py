@@ -1,6 +1,6 @@
 """Lat-long (equirectangular) maps and their lookup; named conventions of other systems.
 
-Our convention (DESIGN.md) is OpenEXR's and Mitsuba 3's: row 0 is +Y, the centre column
+Our convention (docs/conventions.md) is OpenEXR's and Mitsuba 3's: row 0 is +Y, the centre column
 looks along +Z, +X sits at u = 0.25, longitude decreases left to right,
 
     u = atan2(x, -z) / (2 pi)  (mod 1),     v = acos(y) / pi,

@@ -3,7 +3,7 @@
 Both are square images (N, N, C) addressed by normalised coordinates (a, b) in [-1, 1]^2,
 a to the right, b up (row 0 is the top, b = 1 - 2 (i + 0.5) / N, a = 2 (j + 0.5) / N - 1).
 The image centre is +Z (the direction back toward the camera that took the photo), +X
-right, +Y up, the rim -Z (DESIGN.md).
+right, +Y up, the rim -Z (docs/conventions.md).
 
 Mirror ball (orthographic view of a perfect mirror sphere, viewer at v = +Z):
     n = (a, b, sqrt(1 - a^2 - b^2)),   r = 2 (n . v) n - v,

@@ -1,6 +1,6 @@
 """Directions on the unit sphere: safe normalisation, reflection, frames, rotations.
 
-Conventions (DESIGN.md): right-handed world frame, +Y up. A direction ``w`` means
+Conventions (docs/conventions.md): right-handed world frame, +Y up. A direction ``w`` means
 "light arriving from ``w``"; ``L(w)`` is the radiance seen looking along ``w``.
 
 Every function takes arrays with leading batch dimensions, ``(..., 3)``, and is finite in
