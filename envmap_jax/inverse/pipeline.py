@@ -369,9 +369,6 @@ def _clipped_lights(cube: CubeMap, loc: Located, ball: Ball, size: int, grey: Gr
     lower bounds, and a warning. Returns the map and the report's record (None when nothing
     on the ball is clipped and there is no grey ball)."""
     if ball.roughness > 0:
-        if grey is not None:
-            raise MaterialError("a grey ball is fitted beside a smooth (mirror or chrome) ball; "
-                                f"ball {ball.name!r} has roughness {ball.roughness:g}")
         return cube, None  # a glossy lobe spreads a clipped light: no per-pixel bound holds
     lights = clipped_lights(loc.view, loc.work, ball, size)
     if grey is None:
@@ -459,6 +456,9 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
     if cfg.roughness == "fit":
         loc = locate(photo, sphere, fov, cfg.orthographic, rotation, working_radius(ball.roughness, cfg),
                      detection=loc.detection)
+    if grey is not None and ball.roughness > 0:
+        raise MaterialError("a grey ball is fitted beside a smooth (mirror or chrome) ball; "
+                            f"ball {ball.name!r} has roughness {ball.roughness:g}")
     if cfg.model == "sh" and ball.roughness > 0:
         raise MaterialError("model='sh' is for smooth balls (its lights are averaged over a mirror pixel's footprint); "
                             f"ball {ball.name!r} has roughness {ball.roughness:g}: use model='cube'")
