@@ -119,7 +119,7 @@ print_table([("true", true_circle.cx, true_circle.cy, true_circle.r, "-"),
              ("detected", s["cx"], s["cy"], s["r"], f"{s['confidence']:.2f}")],
             ["outline", "cx px", "cy px", "r px", "confidence"], floatfmt=".2f")
 print_table([(k, v) for k, v in [
-    ("face size (used / data-supported)", f"{rep['model']['face_size']} / {rep['model']['face_size_auto']}"),
+    ("face size (used / cap)", f"{rep['model']['face_size']} / {rep['model']['face_size_cap']}"),
     ("ball pixels used", rep["model"]["ball_pixels"]),
     ("clipped fraction of those", rep["model"]["clipped_fraction"]),
     ("prior weight λ", rep["prior_weight"]["value"]),
@@ -269,7 +269,7 @@ else:
 if real is not None:
     rep = real.report
     print_table([(k, v) for k, v in [
-        ("face size (used / data-supported)", f"{rep['model']['face_size']} / {rep['model']['face_size_auto']}"),
+        ("face size (used / cap)", f"{rep['model']['face_size']} / {rep['model']['face_size_cap']}"),
         ("camera", rep["model"]["camera"]),
         ("ball pixels used", rep["model"]["ball_pixels"]),
         ("clipped fraction", rep["model"]["clipped_fraction"]),

@@ -141,8 +141,6 @@ def mitsuba_two_ball_photo(env_image, width: int = 256, height: int = 128, fov_d
     ``fov_deg``, +Y up), so the camera frame is the world frame shifted. Returns the image
     and the two outlines ``(cx, cy, r)`` (chrome, grey) in pixels: the circle fitted to
     each ball's exact projected outline (an ellipse within a fraction of a pixel here)."""
-    import math
-
     import mitsuba as mi
 
     from envmap_jax.testing.photos import mitsuba_envmap_image, mitsuba_variant
@@ -162,20 +160,29 @@ def mitsuba_two_ball_photo(env_image, width: int = 256, height: int = 128, fov_d
         "env": {"type": "envmap", "bitmap": mi.Bitmap(mitsuba_envmap_image(np.asarray(env_image, np.float32)))},
     })
     img = np.array(mi.render(scene, spp=spp, seed=seed), np.float64)
-    t = math.tan(math.radians(fov_deg) / 2.0)
 
-    def outline(centre):
-        c = np.asarray(centre, np.float64)
-        d = c / np.linalg.norm(c)
-        a = math.asin(1.0 / np.linalg.norm(c))
-        e1 = np.cross(d, [0.0, 1.0, 0.0])
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(d, e1)
-        phi = np.linspace(0.0, 2.0 * np.pi, 256, endpoint=False)[:, None]
-        u = math.cos(a) * d + math.sin(a) * (np.cos(phi) * e1 + np.sin(phi) * e2)
-        x = width / 2 + u[:, 0] / -u[:, 2] / t * height / 2
-        y = height / 2 - u[:, 1] / -u[:, 2] / t * height / 2
-        cx, cy = x.mean(), y.mean()
-        return float(cx), float(cy), float(np.hypot(x - cx, y - cy).mean())
+    def circle(centre):
+        pts = sphere_outline_px(centre, fov_deg, width, height)
+        cx, cy = pts.mean(axis=0)
+        return float(cx), float(cy), float(np.hypot(pts[:, 0] - cx, pts[:, 1] - cy).mean())
 
-    return img, outline([-separation, 0.0, -distance]), outline([separation, 0.0, -distance])
+    return img, circle([-separation, 0.0, -distance]), circle([separation, 0.0, -distance])
+
+
+def sphere_outline_px(centre, fov_deg: float, width: int, height: int, n: int = 256) -> np.ndarray:
+    """(n, 2) pixel positions (origin top-left) of the exact outline of a unit sphere at the
+    camera-frame ``centre`` seen by a pinhole camera at the origin looking along -Z (+Y up,
+    vertical field of view ``fov_deg``, principal point at the image centre): the rays of
+    the tangent cone, axis ``c / |c|`` and half-angle ``asin(1 / |c|)``, projected."""
+    import math
+
+    c = np.asarray(centre, np.float64)
+    d = c / np.linalg.norm(c)
+    alpha = math.asin(1.0 / np.linalg.norm(c))
+    e1 = np.cross(d, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(d, e1)
+    phi = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)[:, None]
+    rays = math.cos(alpha) * d + math.sin(alpha) * (np.cos(phi) * e1 + np.sin(phi) * e2)
+    f = 0.5 * height / math.tan(math.radians(0.5 * fov_deg))
+    return np.stack([0.5 * width + f * rays[:, 0] / -rays[:, 2], 0.5 * height - f * rays[:, 1] / -rays[:, 2]], -1)

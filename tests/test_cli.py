@@ -601,3 +601,19 @@ def test_demo_out_must_be_a_folder(capsys, sky, tmp_path):
         rc, _, err = cli(capsys, "demo", "--out", out)
         assert rc == 2 and len(err) == 1 and "--out" in err[0], err
     assert leftovers(tmp_path, [sky]) == []
+
+
+def test_face_pattern_output_needs_the_faces_layout(tmp_path, capsys):
+    # found by test_fuzz_cli: 'o_{face}.exr' with --to cube (or from render) left hidden
+    # partial files behind; now refused up front, and a group's cleanup removes both forms
+    from envmap_jax.cli import main
+    from envmap_jax.io import write_image
+
+    write_image(str(tmp_path / "sky.exr"), np.full((16, 32, 3), 0.5, np.float32))
+    out = str(tmp_path / "o_{face}.exr")
+    assert main(["convert", str(tmp_path / "sky.exr"), out, "--to", "cube"]) == 2
+    assert main(["render", str(tmp_path / "sky.exr"), out, "--object", "sphere", "--material", "mirror",
+                 "--size", "8,8"]) == 2
+    err = capsys.readouterr().err
+    assert "use --to faces" in err and "cannot be a '{face}' pattern" in err
+    assert sorted(os.listdir(tmp_path)) == ["sky.exr"]

@@ -52,9 +52,9 @@ def test_cut_by_frame():
 # --------------------------------------------------------------------------------------
 # Balls as people photograph them (issue 11)
 
-import math  # noqa: E402
 
 from tests.conftest import data_path  # noqa: E402
+from tests.helpers import sphere_outline_px  # noqa: E402
 
 # FrostKiwi crops (top, bottom, left, right, image size) from SOURCES.md: the reference circles.
 CROPS = {"tokyo": (32, 39, 63, 17, 2960), "lamp": (151, 110, 145, 119, 4096),
@@ -154,17 +154,7 @@ def _mitsuba_off_axis(size=192, fov=60.0, centre=(1.777, 1.026, -5.638), spp=16)
         "env": {"type": "envmap", "bitmap": mi.Bitmap(env.astype(np.float32))},
     })
     img = np.asarray(mi.render(scene), np.float64)
-    c = np.asarray(centre, np.float64)
-    d = c / np.linalg.norm(c)
-    alpha = math.asin(1.0 / np.linalg.norm(c))
-    e1 = np.cross(d, [0.0, 1.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(d, e1)
-    phi = np.linspace(0, 2 * np.pi, 720, endpoint=False)
-    rays = math.cos(alpha) * d + math.sin(alpha) * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
-    f = 0.5 * size / math.tan(math.radians(0.5 * fov))
-    truth = np.stack([0.5 * size + f * rays[:, 0] / -rays[:, 2], 0.5 * size - f * rays[:, 1] / -rays[:, 2]], -1)
-    return img, truth
+    return img, sphere_outline_px(centre, fov, size, size, 720)
 
 
 def test_mitsuba_perspective_ball_off_axis_outline_is_an_ellipse():

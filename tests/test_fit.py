@@ -141,7 +141,9 @@ def test_fit_probe_bad_input():
     a = np.full((40, 40, 3), 0.5, np.float32)
     ph1 = Photo(a, a * 0 + 0.01, np.zeros(a.shape, bool), 0.1, True, "a")
     ph2 = Photo(a[:30], a[:30] * 0 + 0.01, np.zeros(a[:30].shape, bool), 0.2, True, "b")
-    with pytest.raises(PhotoError, match="different sizes"):
+    # brackets of different sizes are registered (inverse/registration.py) rather than
+    # refused; HDR photos, though, are already merged: a clear error, not a silent merge
+    with pytest.raises(PhotoError, match="must be LDR"):
         F.fit_probe([ph1, ph2], sphere=(20, 20, 15))
     ph3 = Photo(a, a * 0 + 0.01, np.ones(a.shape, bool), None, False, "c")
     with pytest.raises(PhotoError, match="clipped"):

@@ -3,8 +3,6 @@
 import numpy as np
 import pytest
 
-from envmap_jax.errors import SphereNotFoundError
-
 from tests.conftest import data_path
 
 # FrostKiwi crops (top, bottom, left, right, image size) from SOURCES.md: a check, not an input.
@@ -71,12 +69,10 @@ def test_olapietka_brackets_merge_and_ball():
     hdr = merge_brackets(ph)
     # the merge extends the range: fewer clipped pixels than the longest exposure alone
     assert np.asarray(hdr.clipped).mean() < 0.5 * np.asarray(ph[0].clipped).mean()
-    # In the full cluttered room the detector finds two circles of similar score (the ball
-    # and a round bag on the shelf) and says so rather than guessing; the ball, at about
-    # (750, 550) with a radius of about 70 px in the student's photos, is one of them.
-    with pytest.raises(SphereNotFoundError, match="several candidate") as err:
-        detect_sphere(np.asarray(hdr.linear), min_radius=20)
-    assert "(75" in str(err.value)
-    # Given the region the photographer framed (the middle third), it is found alone.
+    # In the full cluttered room (a round bag on the shelf beside it) the detector finds the
+    # ball itself, at about (750, 550) with a radius of about 70 px in the student's photos.
+    det = detect_sphere(np.asarray(hdr.linear), min_radius=20)
+    assert abs(det.circle.cx - 752) < 15 and abs(det.circle.cy - 550) < 15 and 55 < det.circle.r < 85
+    # and within the region the photographer framed (the middle third) too
     det = detect_sphere(np.asarray(hdr.linear)[:, 500:1000], min_radius=20)
     assert abs(det.circle.cx + 500 - 752) < 15 and abs(det.circle.cy - 550) < 15 and 55 < det.circle.r < 85

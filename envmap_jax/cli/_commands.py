@@ -127,6 +127,8 @@ def cmd_convert(args) -> int:
     from ..io import read_envmap, write_envmap
     from ..maps import rotate_env
 
+    if "{face}" in args.output and args.to != "faces":
+        raise UsageError(f"an output holding '{{face}}' names six face files: use --to faces (got --to {args.to})")
     group = OutputGroup([args.input], [args.output])
     rotate = finite_floats(args.rotate, 3, "--rotate") if args.rotate else None
     probe_in = args.from_layout in ("mirrorball", "angular")
@@ -178,6 +180,8 @@ def cmd_render(args) -> int:
     from ..render.render import render_to_file
 
     is_mesh = args.object != "sphere"
+    if "{face}" in args.output:
+        raise UsageError("render writes one image: its output cannot be a '{face}' pattern")
     group = OutputGroup([args.env] + ([args.object] if is_mesh else []), [args.output])
     width, height = parse_image_size(args.size)
     eye, target, up = (finite_floats(getattr(args, k), 3, f"--{k}") for k in ("eye", "target", "up"))

@@ -278,8 +278,10 @@ class OutputGroup:
         return [(t, f) for final, tmp in self._temps.items() for t, f in zip(_face_expand(tmp), _face_expand(final))]
 
     def discard(self) -> None:
-        """Remove every temporary written so far."""
-        for tmp, _ in self._pairs():
+        """Remove every temporary written so far (a ``{face}`` name both as the six face
+        files and as itself: a writer that is not writing faces takes it literally)."""
+        leftovers = [t for t, _ in self._pairs()] + [t for t in self._temps.values() if "{face}" in t]
+        for tmp in leftovers:
             try:
                 os.unlink(tmp)
             except FileNotFoundError:
