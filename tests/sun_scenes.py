@@ -37,7 +37,8 @@ def procedural_sun_map(place: str, height: int = 128) -> np.ndarray:
     return np.asarray(pr.procedural_sky(height, "latlong", sky=sky).image, np.float64)
 
 
-def _area_average(img: np.ndarray, height: int) -> np.ndarray:
+def area_average(img: np.ndarray, height: int) -> np.ndarray:
+    """A lat-long image area-averaged (solid-angle weights per row) to ``height`` x ``2 height``, float64."""
     h, w = img.shape[:2]
     k = h // height
     theta_edges = np.pi * np.arange(h + 1) / h
@@ -56,7 +57,7 @@ def rooitou_sun_map(place: str, height: int = 128) -> np.ndarray | None:
     import OpenImageIO as oiio
 
     img = oiio.ImageBuf(str(path)).get_pixels(oiio.FLOAT)[..., :3].astype(np.float64)
-    img = _area_average(img, height)
+    img = area_average(img, height)
     lum = img @ np.array([0.2126, 0.7152, 0.0722])
     col = int(np.unravel_index(np.argmax(lum), lum.shape)[1])
     w = img.shape[1]

@@ -30,6 +30,7 @@ from envmap_jax.maps.latlong import LatLong, lookup_latlong, uv_to_dir  # noqa: 
 from envmap_jax.render import camera as cam  # noqa: E402
 from envmap_jax.render import geometry as geo  # noqa: E402
 from envmap_jax.render.render import render  # noqa: E402
+from sun_scenes import area_average  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -59,14 +60,7 @@ def read_latlong(name: str, height: int) -> np.ndarray:
     path = DATA / "envmaps" / "polyhaven_1k" / name
     if not path.exists():
         pytest.skip(f"real test data not available: {path}")
-    img = oiio.ImageBuf(str(path)).get_pixels(oiio.FLOAT)[..., :3].astype(np.float64)
-    h, w = img.shape[:2]
-    k = h // height
-    theta_edges = np.pi * np.arange(h + 1) / h
-    wrow = (np.cos(theta_edges[:-1]) - np.cos(theta_edges[1:]))[:, None, None]
-    num = (img * wrow).reshape(height, k, w // k, k, 3).sum(axis=(1, 3))
-    den = np.broadcast_to(wrow, (h, w, 1)).reshape(height, k, w // k, k, 1).sum(axis=(1, 3))
-    return num / den
+    return area_average(oiio.ImageBuf(str(path)).get_pixels(oiio.FLOAT)[..., :3].astype(np.float64), height)
 
 
 def mitsuba_envmap_image(image: np.ndarray) -> np.ndarray:
