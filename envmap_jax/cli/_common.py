@@ -68,27 +68,25 @@ def finite_float(text: str) -> float:
     return v
 
 
-def positive_int(text: str) -> int:
-    """An ``argparse`` type: an integer >= 1 (0 and negative values are usage errors, so
-    no size silently means "default")."""
+def _int_at_least(text: str, low: int, what: str) -> int:
     try:
         v = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    if v < low:
+        raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
     return v
+
+
+def positive_int(text: str) -> int:
+    """An ``argparse`` type: an integer >= 1 (0 and negative values are usage errors, so
+    no size silently means "default")."""
+    return _int_at_least(text, 1, "a positive integer")
 
 
 def nonnegative_int(text: str) -> int:
     """An ``argparse`` type: an integer >= 0."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}")
-    return v
+    return _int_at_least(text, 0, "an integer >= 0")
 
 
 # --------------------------------------------------------------------------------------
