@@ -254,6 +254,7 @@ class FaceSearch(NamedTuple):
     samples: ProbeSamples
     data: ProbeData
     start: CubeMap | None
+    floor_misfit: float | None = None  # chi^2 / N of ``start`` (a least-smoothed fit)
 
 
 def _level(work, view, ball, config, margin, interpolation, size):
@@ -302,13 +303,13 @@ def choose_face(work: Photo, view: ProbeView, ball: Ball, config: FitConfig, mar
         levels.append(FaceLevel(size, chi2 / max(n, 1), time.perf_counter() - t0))
         if best is not None and gcv > (1.0 - _FACE_MIN_GAIN) * best[0]:
             break
-        best = (gcv, size, smp, data, prob, fit.cube)
-    _, size, smp, data, prob, start = best
+        best = (gcv, size, smp, data, prob, fit.cube, chi2 / max(n, 1))
+    _, size, smp, data, prob, start, floor_misfit = best
     stop = ("the largest allowed" if size == sizes[-1] else
             f"the next face lowers GCV by less than {_FACE_MIN_GAIN:.0%}")
     rule = (f"coarse to fine over {sizes} (cap: {cap_rule}), GCV = N chi2 / (N - dof)^2 with dof = the texel "
             f"channels the pixels see, one noise model; {stop}")
-    return FaceSearch(FaceChoice(size, rule, cap, tuple(levels)), prob, smp, data, start)
+    return FaceSearch(FaceChoice(size, rule, cap, tuple(levels)), prob, smp, data, start, floor_misfit)
 
 
 # --------------------------------------------------------------------------------------
@@ -495,7 +496,7 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
         face, data, samples = search.choice, search.data, search.samples
         fit = fit_map(search.problem, prior_weight=cfg.prior_weight, solver=cfg.solver, loss=loss, prior=cfg.prior,
                       delta=cfg.delta, lam_range=tuple(cfg.prior_range), max_solves=cfg.max_solves,
-                      progress=cfg.progress, x0=search.start)
+                      progress=cfg.progress, x0=search.start, floor_misfit=search.floor_misfit)
         t_fit = time.perf_counter()
         cube = fit.cube
         std, method = (None, None)

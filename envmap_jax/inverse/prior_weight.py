@@ -166,22 +166,33 @@ def misfit_prior_weight(
         lam = float(math.exp(math.log(lams[k]) + min(max(t, 0.0), 1.0) * (math.log(lams[k + 1]) - math.log(lams[k]))))
     return lam, {"prior_weight": lams.tolist(), "chi2": chi2.tolist(), "target_chi2": target, "num_data": num}
 
-def discrepancy_search(run, x_init, lam_range, max_solves, *, target_factor: float = 1.0, known=None):
+def discrepancy_search(run, x_init, lam_range, max_solves, *, target_factor: float = 1.0, known=None,
+                       start: float = 1e-2, floor_misfit: float | None = None):
     """Morozov's discrepancy principle: ``lam`` with ``chi^2(lam) = c N`` (``c`` =
     ``target_factor``: 1 for a noise model that describes the misfit, the estimated
     overdispersion otherwise).
 
     ``run(lam, x_start) -> (x, record)`` solves at one weight. ``chi^2`` grows
-    monotonically with ``lam``; a secant search on ``log chi^2`` against ``log lam``
-    (slope clamped to [0.05, 2]), each solve warm-started from the last, stopping within
-    20 % of the target (or half the gap between ``known``'s misfit and the target, when
-    narrower), at a bound of ``lam_range`` or after ``max_solves`` solves. ``known``:
-    ``(lam, x, record)`` of a solve already made (the secant's first point; when its misfit
-    already reaches the target, no solve is made).
+    monotonically with ``lam`` from ``chi^2_0``, the least-smoothed fit's misfit. Without
+    an estimate of ``chi^2_0``: a secant search on ``log chi^2`` against ``log lam``
+    (slope clamped to [0.05, 2]). With one (``floor_misfit = chi^2_0 / N``, from a fit at
+    the smallest weight: the pipeline's face search has one): the secant runs on the
+    *excess* ``log(chi^2 - chi^2_0)``, which near the floor grows like ``lam^2`` and further
+    up like ``lam^s``, ``s`` about 0.4-1 (a first step takes ``s = 0.75``, later ones the
+    measured slope, clamped to [0.2, 3]), where ``log chi^2`` is flat: the search then
+    needs two or three solves where the plain secant needs five or six, and it never solves
+    near the floor, where the problem is worst conditioned. Either way a bracketed target
+    is interpolated between the bracket's ends (kept within its inner 80 %); each solve is
+    warm-started from the last; the search stops within 20 % of the target (or half the
+    gap between ``known``'s misfit and the target, when narrower), at a bound of
+    ``lam_range`` or after ``max_solves`` solves. ``start``: the first weight tried.
+    ``known``: ``(lam, x, record)`` of a solve already made (the secant's first point;
+    when its misfit already reaches the target, no solve is made).
     Returns ``(x, record)`` of the solve closest to the target.
     """
     lo, hi = math.log(lam_range[0]), math.log(lam_range[1])
     pts, best = [], None
+    floor = None
 
     def target_of(r):
         return math.log(max(target_factor * r["num_data"], 1e-30))
@@ -189,46 +200,64 @@ def discrepancy_search(run, x_init, lam_range, max_solves, *, target_factor: flo
     def miss(r):
         return abs(math.log(max(r["chi2"], 1e-30)) - target_of(r)) if r["finite"] else math.inf
 
+    def coord(chi2):
+        # The search's ordinate: log chi^2, or log of its excess over the floor.
+        if floor is None:
+            return math.log(max(chi2, 1e-30))
+        return math.log(max(chi2 - floor, 1e-6 * floor))
+
     tol = math.log(1.2)
     if known is not None:
         lam_k, x_k, rec_k = known
-        pts.append((math.log(lam_k), math.log(max(rec_k["chi2"], 1e-30))))
+        pts.append((math.log(lam_k), rec_k["chi2"]))
         best = (x_k, rec_k)
-        gap = target_of(rec_k) - pts[0][1]
+        gap = target_of(rec_k) - math.log(max(rec_k["chi2"], 1e-30))
         if rec_k["finite"] and gap <= 0:
             return best  # the smallest weight already misfits at least the target: no search
         # A target just above the smallest weight's misfit (a model error estimated from it)
         # needs a band narrower than the gap, or the search would stop where it starts.
         tol = min(tol, 0.5 * gap)
-    log_lam = min(max(math.log(1e-2), lo), hi)
+    log_lam = min(max(math.log(start), lo), hi)
     x_cur, rec = run(math.exp(log_lam), x_init if best is None else best[0])
-    pts.append((log_lam, math.log(max(rec["chi2"], 1e-30))))
+    pts.append((log_lam, rec["chi2"]))
     if best is None or miss(rec) <= miss(best[1]):
         best = (x_cur, rec)
-    target = target_of(rec)
+    target_chi2 = math.exp(target_of(rec))
+    if floor_misfit is not None and math.isfinite(floor_misfit) and floor_misfit * rec["num_data"] < 0.95 * target_chi2:
+        floor = float(floor_misfit) * rec["num_data"]
     for _ in range(max_solves - 1):
-        err = pts[-1][1] - target
-        if not rec["finite"] or abs(err) < tol:
+        if not rec["finite"] or abs(math.log(max(rec["chi2"], 1e-30)) - target_of(rec)) < tol:
             break
-        below = [p for p in pts if p[1] < target]
-        above = [p for p in pts if p[1] > target]
+        target = coord(target_chi2)
+        cur = [(l, coord(c)) for l, c in pts]
+        err = cur[-1][1] - target
+        below = [p for p in cur if p[1] < target]
+        above = [p for p in cur if p[1] > target]
         if below and above:
-            # A bracket: interpolate log chi^2 linearly in log lam between its ends.
+            # A bracket: interpolate the ordinate linearly in log lam between its ends.
             (l0, c0), (l1, c1) = max(below), min(above)
             t = (target - c0) / (c1 - c0) if c1 != c0 else 0.5
             new = l0 + min(max(t, 0.1), 0.9) * (l1 - l0)
-        elif len(pts) == 1:
+        elif floor is not None:
+            if len(cur) >= 2:
+                (l0, c0), (l1, c1) = sorted(cur[-2:])
+                slope = (c1 - c0) / (l1 - l0) if l1 != l0 else 0.75
+                slope = min(max(slope, 0.2), 3.0)
+            else:
+                slope = 0.75
+            new = cur[-1][0] - err / slope
+        elif len(cur) == 1:
             new = log_lam - 1.5 * err
         else:
-            (l0, c0), (l1, c1) = sorted(pts[-2:])
+            (l0, c0), (l1, c1) = sorted(cur[-2:])
             slope = (c1 - c0) / (l1 - l0) if l1 != l0 else 0.5
-            new = pts[-1][0] - err / min(max(slope, 0.05), 2.0)
+            new = cur[-1][0] - err / min(max(slope, 0.05), 2.0)
         new = min(max(new, lo), hi)
         if abs(new - pts[-1][0]) < 1e-3:
             break  # pinned at a bound of lam_range
         log_lam = new
         x_cur, rec = run(math.exp(log_lam), x_cur)
-        pts.append((log_lam, math.log(max(rec["chi2"], 1e-30))))
+        pts.append((log_lam, rec["chi2"]))
         if miss(rec) <= miss(best[1]):
             best = (x_cur, rec)
     return best

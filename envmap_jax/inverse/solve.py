@@ -123,6 +123,7 @@ def fit_map(
     max_solves: int = DEFAULTS.max_solves,
     progress: bool = False,
     raise_on_failure: bool = True,
+    floor_misfit: float | None = None,
 ) -> MapFit:
     """Fit cube texels of face ``size`` to ``data`` (module doc for the objective).
 
@@ -145,6 +146,11 @@ def fit_map(
     :class:`RelativeCG`, ``"cg"``: lineax's CG, ``"qr"``: dense QR). Raises
     :class:`ConvergenceError`, stating the residual reached, when a solve produces
     non-finite values or ends far from the data, unless ``raise_on_failure`` is False.
+    ``floor_misfit``: ``chi^2 / N`` of a least-smoothed fit of the same data, when one was
+    made (the pipeline's face search): the discrepancy search then starts at ``lam = 1``
+    and steps on the excess misfit (:func:`~.prior_weight.discrepancy_search`), and
+    ``"auto"`` with ``floor_misfit > 1.5`` solves once at the smallest weight instead of
+    searching down to it (then checks that ``chi^2 = N`` is indeed out of reach there).
     """
     prob = data if isinstance(data, Problem) else make_problem(data, size)
     size = prob.size
@@ -203,7 +209,20 @@ def fit_map(
                 rule = "discrepancy with the misfit as noise"
             x_fit, rec = run(lam_sel, x_fit)
         elif prior_weight in ("discrepancy", "auto"):
-            x_fit, rec = discrepancy_search(run, x_init, lam_range, max_solves)
+            known = None
+            if prior_weight == "auto" and floor_misfit is not None and floor_misfit > 1.5:
+                # The least-smoothed fit already misfits: the search would end at the
+                # smallest weight. Solve there once; search only if chi2 = N is within reach.
+                x_lo, rec_lo = run(lam_range[0], x_init)
+                known = (lam_range[0], x_lo, rec_lo)
+            if known is not None and rec_lo["finite"] and rec_lo["chi2"] > 1.5 * max(rec_lo["num_data"], 1):
+                x_fit, rec = x_lo, rec_lo
+            elif floor_misfit is not None:
+                x_fit, rec = discrepancy_search(run, x_init if known is None else known[1], lam_range,
+                                                max_solves - (known is not None), known=known, start=1.0,
+                                                floor_misfit=floor_misfit)
+            else:
+                x_fit, rec = discrepancy_search(run, x_init, lam_range, max_solves)
             rule = "discrepancy principle chi2 = N"
             if (prior_weight == "auto" and rec["finite"] and rec["prior_weight"] <= lam_range[0] * 1.001
                     and rec["chi2"] > 1.5 * max(rec["num_data"], 1)):
