@@ -186,3 +186,28 @@ def sphere_outline_px(centre, fov_deg: float, width: int, height: int, n: int = 
     rays = math.cos(alpha) * d + math.sin(alpha) * (np.cos(phi) * e1 + np.sin(phi) * e2)
     f = 0.5 * height / math.tan(math.radians(0.5 * fov_deg))
     return np.stack([0.5 * width + f * rays[:, 0] / -rays[:, 2], 0.5 * height - f * rays[:, 1] / -rays[:, 2]], -1)
+
+
+def orthographic_probe_photo(sky, width: int, height: int, circle, *, ball="chrome", exposure: float = 1.0,
+                             noise: float = 0.003, seed: int = 0, background: float = 0.05, supersample: int = 4):
+    """An HDR photo (:class:`~envmap_jax.inverse.Photo`) of a smooth ball seen
+    orthographically, outline ``circle = (cx, cy, r)`` pixels anywhere in a ``width`` x
+    ``height`` frame, under the ANALYTIC procedural ``sky`` (float64
+    :func:`~envmap_jax.maps.procedural.sky_radiance` at ``supersample^2`` sub-pixel
+    mirror directions, the ball's Fresnel; no cube map in between), times ``exposure``,
+    plus Gaussian noise of ``noise`` times the median pixel (the photo's sigma)."""
+    from envmap_jax.inverse import ProbeView, SphereCircle, parse_ball, photo_from_array, sample_geometry
+    from envmap_jax.maps.procedural import sky_radiance
+
+    view = ProbeView(width, height, SphereCircle(*(float(v) for v in circle)), None)
+    k = int(supersample)
+    o = (np.arange(k) + 0.5) / k
+    ox, oy = np.meshgrid(o, o)
+    jj, ii = np.meshgrid(np.arange(width), np.arange(height))
+    geo = sample_geometry(view, jj[..., None] + ox.ravel(), ii[..., None] + oy.ravel())
+    b = parse_ball(ball)
+    rad = sky_radiance(sky, np.asarray(geo.dirs, np.float64)) * np.asarray(b.reflectance(geo.cos), np.float64)
+    img = np.where(np.asarray(geo.hit)[..., None], rad, background).mean(axis=2) * exposure
+    sigma = noise * float(np.median(img))
+    img = img + sigma * np.random.default_rng(seed).standard_normal(img.shape)
+    return photo_from_array(img.astype(np.float32), hdr=True, noise=sigma, source=f"orthographic sky {seed}")

@@ -18,6 +18,7 @@ Modules, each depending only on those listed before it (and on ``maps``, ``light
 * ``multiview`` (``fit_views``: several views in one map);
 * ``grey_ball`` (clipped lights: their bounds, and their power from a grey ball);
 * ``pipeline`` (``fit_probe``: photos -> map, uncertainty, report).
+* ``batch`` (``fit_probes``: many photos, one compiled program per group, vmapped and sharded).
 
 ``config`` (:class:`FitConfig`, the defaults of every layer) and ``report``
 (:class:`FitReport`) are leaves.
@@ -82,6 +83,11 @@ from .photo import merge_brackets as merge_brackets
 from .photo import photo_from_array as photo_from_array
 from .pipeline import FitResult as FitResult
 from .pipeline import fit_probe as fit_probe
+from .batch import BatchFit as BatchFit
+from .batch import GroupFit as GroupFit
+from .batch import batch_mesh as batch_mesh
+from .batch import canonical_photo as canonical_photo
+from .batch import fit_probes as fit_probes
 from .problem import Problem as Problem
 from .report import FitReport as FitReport
 from .problem import make_problem as make_problem
@@ -103,6 +109,7 @@ from .solvers import RelativeCG as RelativeCG
 from .uncertainty import posterior_std as posterior_std
 
 __all__ = [
+    "BatchFit", "GroupFit", "batch_mesh", "canonical_photo", "fit_probes",
     "Ellipse", "fit_ellipse", "score_circles", "ClippedLight", "GreyBall", "GreyBallFit", "clipped_lights", "fit_clipped_powers", "grey_ball_rows", "NoiseEstimate", "estimate_photo_noise", "BracketMerge", "CameraChoice", "ClippedLightBound", "camera_from_exif", "clipped_light_bound", "merge_exposures", "BracketRegistration", "locate_brackets", "CameraResponse", "recover_response",
     "Ball", "FitConfig", "FitReport", "FitResult", "MapFit", "MultiViewFit", "ParametricEnv", "ParametricFit", "ParametricSelection", "Photo",
     "Problem", "ProbeData", "ProbeOperator", "ProbeSamples", "ProbeView", "RelativeCG", "RoughnessFit",
