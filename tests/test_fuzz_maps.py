@@ -237,10 +237,11 @@ def test_smooth_maps_round_trip_through_every_layout(seed, via):
     back = to_latlong(mid, 16)
     ref = np.asarray(src.image, np.float64)
     err = np.abs(np.asarray(back.image, np.float64) - ref) / np.abs(ref)
-    # Near -Z (the rim) a probe pixel spans the most solid angle, and the rim pixels are
-    # blended with the black outside the disc: a mirror ball of 64 px has under one pixel
-    # of radial resolution within ~30 deg of -Z (measured max 0.36 there). Compared away
-    # from it: within 45 deg of -Z excluded for the mirror ball, 12 deg for the angular map.
+    # Near -Z (the rim) a probe pixel spans the most solid angle: a mirror ball of 64 px
+    # has under one pixel of radial resolution within ~30 deg of -Z. The lookup reads only
+    # the disc there (it used to blend in the black corners: max 0.36); measured over 20
+    # seeds, max 0.087 within 30 deg of -Z (mirror ball) and 0.021 (angular), so the rim
+    # has its own bound and the tighter one holds away from it (45 / 12 deg).
     from envmap_jax.maps.latlong import _texel_grid_np as ll_grid
 
     cos_from_minus_z = -ll_grid(16, 32)[..., 2]
@@ -250,3 +251,4 @@ def test_smooth_maps_round_trip_through_every_layout(seed, via):
     # all texels), max <= 2.2e-2 away from the rim.
     assert err.mean() < 1.5e-2, err.mean()
     assert err[keep].max() < 4e-2, err[keep].max()
+    assert err.max() < {"mirrorball": 0.15, "angular": 4e-2}.get(via, 4e-2), err.max()

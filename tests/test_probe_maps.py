@@ -63,3 +63,27 @@ def test_probe_lookup_at_pixel_centres_returns_pixel():
         np.testing.assert_allclose(vals[inner], np.asarray(img)[inner], atol=1e-4)
         vals = np.asarray(P.lookup_probe(cls(img), d, "nearest"))
         np.testing.assert_allclose(vals[inner], np.asarray(img)[inner], atol=0)
+
+
+def test_lookup_near_minus_z_reads_only_the_disc():
+    """Directions near -Z map to the rim, where bilinear taps straddle the disc's edge: the
+    lookup renormalises over the taps whose pixel centre lies on the disc, so a map that is
+    1 on the disc returns 1 there whatever the corners hold (before: the corners' 0 was
+    blended in: down to 0.08 (mirror ball) and 0.16 (angular) at 64 px within 30 degrees
+    of -Z), and the gradient with
+    respect to the image gives the corners no weight."""
+    n = 64
+    a, b = P.pixel_ab(n)
+    disc = (a * a + b * b) <= 1.0
+    img = np.where(disc, 1.0, 0.0)[..., None].repeat(3, -1).astype(np.float32)
+    rng = np.random.default_rng(3)
+    theta = np.radians(rng.uniform(0.0, 30.0, 2000))
+    phi = rng.uniform(0.0, 2 * np.pi, 2000)
+    dirs = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), -np.cos(theta)], -1)
+    for cls in (P.MirrorBall, P.Angular):
+        got = np.asarray(P.lookup_probe(cls(jnp.asarray(img)), jnp.asarray(dirs, jnp.float32)))
+        np.testing.assert_allclose(got, 1.0, atol=1e-5)
+        g = jax.grad(lambda im: P.lookup_probe(cls(im), jnp.asarray(dirs, jnp.float32)).sum())(jnp.asarray(img))
+        assert float(jnp.abs(g[~disc]).max()) == 0.0
+        # The weights still sum to one per lookup (3 channels x 2000 directions).
+        assert abs(float(g.sum()) - 3 * 2000) < 1e-2

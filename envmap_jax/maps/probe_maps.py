@@ -90,7 +90,12 @@ def pixel_ab(n: int, xp=np):
 
 
 def _bilinear_image(img, a, b):
-    """Bilinear sample of an (N, N, C) image at (a, b), clamped at the border."""
+    """Bilinear sample of an (N, N, C) image at (a, b), clamped at the border, over the
+    disc only: each of the four taps counts where its pixel centre lies on the disc
+    (``a^2 + b^2 <= 1``), and the weights are renormalised over those. Near the rim (for
+    the mirror ball, every direction within ~30 degrees of -Z) a plain bilinear lookup
+    would blend in the image's corners, which hold no direction (black, or whatever the
+    photo shows there). A position with no tap on the disc falls back to the plain blend."""
     n, _, c = img.shape
     x = jnp.clip((a + 1.0) * 0.5 * n - 0.5, 0.0, n - 1.0)
     y = jnp.clip((1.0 - b) * 0.5 * n - 0.5, 0.0, n - 1.0)
@@ -103,11 +108,19 @@ def _bilinear_image(img, a, b):
     x1 = jnp.minimum(x0 + 1, n - 1)
     y1 = jnp.minimum(y0 + 1, n - 1)
     flat = img.reshape(-1, c)
-    v00, v01 = flat[y0 * n + x0], flat[y0 * n + x1]
-    v10, v11 = flat[y1 * n + x0], flat[y1 * n + x1]
-    top = v00 + fx * (v01 - v00)
-    bot = v10 + fx * (v11 - v10)
-    return top + fy * (bot - top)
+
+    def on_disc(i, j):
+        pa = 2.0 * (j.astype(img.dtype) + 0.5) / n - 1.0
+        pb = 1.0 - 2.0 * (i.astype(img.dtype) + 0.5) / n
+        return (pa * pa + pb * pb <= 1.0).astype(img.dtype)[..., None]
+
+    taps = ((y0, x0, (1.0 - fx) * (1.0 - fy)), (y0, x1, fx * (1.0 - fy)),
+            (y1, x0, (1.0 - fx) * fy), (y1, x1, fx * fy))
+    plain = sum(w * flat[i * n + j] for i, j, w in taps)
+    masked = sum(w * on_disc(i, j) * flat[i * n + j] for i, j, w in taps)
+    total = sum(w * on_disc(i, j) for i, j, w in taps)
+    ok = total > 1e-6
+    return jnp.where(ok, masked / jnp.where(ok, total, 1.0), plain)
 
 
 def _nearest_image(img, a, b):
