@@ -84,7 +84,7 @@ def main() -> None:
     rows = {}
     for name, kw in (("fixed", fixed), ("auto", {})):
         t_many1, fit = timed(lambda: many(**kw))
-        t_many2, _ = timed(lambda: many(**kw))
+        t_many2, fit2 = timed(lambda: many(**kw))
         t_loop1, res = timed(lambda: loop(**kw))
         t_loop2, _ = timed(lambda: loop(**kw))
         g = fit.groups[0]
@@ -93,7 +93,7 @@ def main() -> None:
             "fit_probe_loop_first_s": t_loop1, "fit_probe_loop_again_s": t_loop2,
             "speedup_again": t_loop2 / t_many2,
             "groups": len(fit.groups), "group_face": g.face.size, "group_prior_weight": g.prior_weight.value,
-            "group_time_s": g.time_s,
+            "group_time_s_first": g.time_s, "group_time_s_again": fit2.groups[0].time_s,
             "fit_probes_chi2_per_datum": fit.chi2_per_datum.tolist(),
             "fit_probe_faces": [r.report.face.size for r in res],
             "fit_probe_prior_weights": [r.report.prior_weight.value for r in res],

@@ -28,9 +28,9 @@ prior weight by the discrepancy principle), so two photos rarely run the same pr
 4. The solve: the stages of :func:`~.solve.fit_map` at a fixed weight (the least-smoothed
    least-squares fit that sets the relative prior's brightness scale; the fit at ``lam``
    without positivity; from it, clamped positive, the softplus-positive fit, kept for the
-   photos whose first fit has negative texels), written for one photo and ``jax.vmap``-ed
-   over the batch axis of the data under one ``jax.jit``: one compilation per group
-   shape. The result equals a loop of ``fit_map`` over the same problems (to float32
+   photos whose fit has negative texels and skipped, by a ``lax.cond`` on the batch, when
+   none has), written for one photo and ``jax.vmap``-ed over the batch axis of the data
+   under one ``jax.jit``: one compilation per group shape. The result equals a loop of ``fit_map`` over the same problems (to float32
    rounding; tests/test_batch.py).
 5. Devices. With ``mesh`` (a :class:`jax.sharding.Mesh` with a ``"batch"`` axis,
    :func:`batch_mesh`), the data are placed with ``NamedSharding(mesh, P("batch"))``
@@ -62,14 +62,13 @@ from ..maps.cubemap import CubeMap
 from .config import DEFAULTS, FitConfig
 from .data import map_scale, probe_data
 from .model import ProbeView, SphereCircle, parse_ball
-from .operator import ProbeOperator, probe_operator
+from .operator import ProbeOperator, apply_operator, edge_pair_array, probe_operator
 from .photo import Photo
 from .pipeline import choose_face, choose_interpolation, face_cap, load_photos, locate, working_radius
 from .problem import (
     Problem,
     SolveArgs,
     SolveConfig,
-    data_residual,
     diag_majoriser,
     map_from_z,
     residuals,
@@ -219,60 +218,84 @@ def _stage(x_start, args: SolveArgs, cfg: SolveConfig):
     return map_from_z(sol.value, args, cfg), sol.stats["num_steps"], sol.result == optx.RESULTS.successful
 
 
-def solve_one(op: ProbeOperator, reflectance: Float[Array, "P 3"], value: Float[Array, "P 3"],
-              sigma: Float[Array, "P 3"], censored: Bool[Array, "P 3"], lam: Float[Array, ""],
-              lam_first: Float[Array, ""], cfg: BatchSolveConfig) -> BatchSolution:
-    """:func:`~.solve.fit_map` at the fixed prior weight ``lam`` as one traceable function
-    of one photo's data (fields of :class:`BatchSolution` without the batch axis).
-
-    ``reflectance`` (P, 3): the mean sample reflectance of each pixel (the map's radiance
-    scale, :func:`~.data.map_scale`); ``lam_first``: the weight of the first fit (fit_map's
-    ``10 * lam_range[0]``). Stages as fit_map's: the first fit (l2, smooth prior, from the
-    flat map at the radiance scale) when ``cfg.first_fit``; the relative prior's edge
-    weights from it; the fit at ``lam`` without positivity; then, where that map has a
-    negative texel, the positive fit from it clamped at ``1e-3`` of the scale (computed
-    for every photo, kept where needed: a batch runs one program)."""
-    sc = cfg.solve
+def _problem(op, reflectance, value, sigma, censored, x_first, cfg: SolveConfig) -> Problem:
+    """One photo's :class:`~.problem.Problem` on the shared operator; with the relative
+    prior, its edge weights from the first fit ``x_first`` (None: not yet made)."""
     prob = Problem(op, value, sigma, censored, diag_majoriser(op, sigma), map_scale(value, censored, reflectance))
-    size = op.size
-    x = jnp.full((6, size, size, 3), 1.0, jnp.float32) * prob.map_scale
+    return prob.with_relative_prior(x_first) if cfg.prior == "relative" and x_first is not None else prob
+
+
+def solve_linear(op: ProbeOperator, reflectance: Float[Array, "P 3"], value: Float[Array, "P 3"],
+                 sigma: Float[Array, "P 3"], censored: Bool[Array, "P 3"], lam: Float[Array, ""],
+                 lam_first: Float[Array, ""], cfg: BatchSolveConfig):
+    """:func:`~.solve.fit_map`'s stages before positivity, at the fixed prior weight
+    ``lam``, for one photo's data: the first fit (l2, smooth prior, from the flat map at
+    the radiance scale, weight ``lam_first``: fit_map's ``10 * lam_range[0]``) when
+    ``cfg.first_fit``, then the fit at ``lam`` without positivity from it (the relative
+    prior's edge weights from the first fit). ``reflectance`` (P, 3): each pixel's mean
+    sample reflectance (the radiance scale, :func:`~.data.map_scale`). Returns the first
+    fit (the start where there is none), the fit, its steps and success."""
+    sc = cfg.solve
+    prob = _problem(op, reflectance, value, sigma, censored, None, sc)
+    x = jnp.full((6, op.size, op.size, 3), 1.0, jnp.float32) * prob.map_scale
     linear = sc._replace(positivity=False)
     steps = jnp.zeros((), jnp.int32)
     if cfg.first_fit:
         x, s0, _ = _stage(x, prob.args(lam_first), linear._replace(loss="l2", prior="smooth"))
         steps = steps + s0
-    if sc.prior == "relative":
-        prob = prob.with_relative_prior(x)
-    args = prob.args(lam)
-    x1, s1, ok1 = _stage(x, args, linear)
-    steps = steps + s1
-    x_fit, ok = x1, ok1
-    finite1 = jnp.all(jnp.isfinite(x1))
-    if sc.positivity:
-        floor = 1e-3 * prob.map_scale
-        x2, s2, ok2 = _stage(jnp.maximum(x1, floor), args, sc)
-        use = finite1 & (jnp.min(x1) < 0.0)
-        x_fit = jnp.where(use, x2, x1)
-        ok = jnp.where(use, ok2, ok1)
-        steps = steps + jnp.where(use, s2, 0)
-    r = data_residual(x_fit, args)
+    args = _problem(op, reflectance, value, sigma, censored, x, sc).args(lam)
+    x1, s1, ok = _stage(x, args, linear)
+    return x, x1, steps + s1, ok
+
+
+def solve_positive(op: ProbeOperator, reflectance: Float[Array, "P 3"], value: Float[Array, "P 3"],
+                   sigma: Float[Array, "P 3"], censored: Bool[Array, "P 3"], x_first: Float[Array, "6 S S 3"],
+                   x_fit: Float[Array, "6 S S 3"], lam: Float[Array, ""], cfg: BatchSolveConfig):
+    """fit_map's positive stage for one photo: the softplus-positive fit at ``lam`` from
+    ``x_fit`` clamped at ``1e-3`` of the radiance scale (the same problem as
+    :func:`solve_linear`'s, rebuilt from ``x_first``). Returns the map, steps, success."""
+    prob = _problem(op, reflectance, value, sigma, censored, x_first, cfg.solve)
+    return _stage(jnp.maximum(x_fit, 1e-3 * prob.map_scale), prob.args(lam), cfg.solve)
+
+
+def _misfit(op, value, sigma, censored, x):
+    """``chi^2`` and the number of active data of map ``x`` (censored entries count where
+    the model undershoots them), as fit_map's records."""
+    r = (apply_operator(op, x) - value) / sigma  # problem.data_residual, without its solver arguments
+    r = jnp.where(censored, jnp.minimum(r, 0.0), r)
     active = (~censored) | (r < 0)
-    chi2 = jnp.sum(jnp.where(active, r * r, 0.0))
-    num = jnp.sum(active).astype(jnp.float32)
-    finite = jnp.all(jnp.isfinite(x_fit)) & jnp.isfinite(chi2)
-    return BatchSolution(x_fit, chi2, num, steps.astype(jnp.float32), ok, finite)
+    return jnp.sum(jnp.where(active, r * r, 0.0)), jnp.sum(active).astype(jnp.float32)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
 def solve_batch(op: ProbeOperator, reflectance: Float[Array, "P 3"], value: Float[Array, "B P 3"],
                 sigma: Float[Array, "B P 3"], censored: Bool[Array, "B P 3"], lam: Float[Array, ""],
                 lam_first: Float[Array, ""], cfg: BatchSolveConfig) -> BatchSolution:
-    """:func:`solve_one` vmapped over the batch axis of ``value``, ``sigma`` and
-    ``censored`` (B, P, 3); the operator, reflectance and weights are shared. One jit:
-    placed on a mesh, its SPMD partitioner splits the batch axis."""
+    """:func:`~.solve.fit_map` at the fixed weight ``lam`` for every photo of a group:
+    :func:`solve_linear` vmapped over the batch axis of ``value``, ``sigma`` and
+    ``censored`` (B, P, 3), then, when any photo's map has a negative texel,
+    :func:`solve_positive` vmapped and kept for those photos (a ``lax.cond`` on the whole
+    batch: a batch that needs none skips the stage). The operator, reflectance and
+    weights are shared. One jit: placed on a mesh, its SPMD partitioner splits the batch
+    axis."""
     _TRACES["count"] += 1  # runs at trace time only: counts compilations
-    one = functools.partial(solve_one, op, reflectance, lam=lam, lam_first=lam_first, cfg=cfg)
-    out = jax.vmap(one)(value, sigma, censored)
+    x0, x1, steps, ok = jax.vmap(functools.partial(solve_linear, op, reflectance, lam=lam, lam_first=lam_first,
+                                                   cfg=cfg))(value, sigma, censored)
+    x_fit = x1
+    if cfg.solve.positivity:
+        finite = jnp.all(jnp.isfinite(x1), axis=(1, 2, 3, 4))
+        need = finite & (jnp.min(x1, axis=(1, 2, 3, 4)) < 0.0)
+
+        def positive(_):
+            x2, s2, ok2 = jax.vmap(functools.partial(solve_positive, op, reflectance, lam=lam, cfg=cfg))(
+                value, sigma, censored, x0, x1)
+            pick = need[:, None, None, None, None]
+            return jnp.where(pick, x2, x1), steps + jnp.where(need, s2, 0), jnp.where(need, ok2, ok)
+
+        x_fit, steps, ok = jax.lax.cond(jnp.any(need), positive, lambda _: (x1, steps, ok), None)
+    chi2, num = jax.vmap(functools.partial(_misfit, op))(value, sigma, censored, x_fit)
+    finite = jnp.all(jnp.isfinite(x_fit), axis=(1, 2, 3, 4)) & jnp.isfinite(chi2)
+    out = BatchSolution(x_fit, chi2, num, steps.astype(jnp.float32), ok, finite)
     if cfg.out_sharding is not None:
         out = BatchSolution(*(jax.lax.with_sharding_constraint(a, cfg.out_sharding) for a in out))
     return out
@@ -471,6 +494,8 @@ def _fit_group(members: Sequence[_Prepared], idx: list, radius: int, interp: str
     face, face_sizes = _group_face(members, idx, reps, view, ball, cfg, margin, interp, mirror_px)
     samples = ball_samples(view, ball, spp=cfg.spp, margin=margin, face_size=face.size)
     op = probe_operator(samples, face.size, interp)
+    # The seam graph is host data (cached per face size): built here, outside the trace.
+    edge_pair_array(face.size)
     refl = jnp.mean(samples.reflectance, axis=1)
     rows = _data_rows(members, samples, cfg, radius, face.size)
     pw, lams = _group_prior_weight(op, refl, rows, reps, idx, cfg)
