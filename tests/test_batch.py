@@ -55,7 +55,7 @@ def four():
 
 def test_batch_equals_a_loop_of_fit_map_and_recovers_the_scene(four):
     """The vmapped program gives what fit_map gives photo by photo on the same problems
-    (same face 8, same weight 1): measured 3e-7 of the peak; asserted 1e-5 (float32
+    (same face 8, same weight 1): measured 4e-7 of the peak; asserted 1e-5 (float32
     rounding of differently batched reductions). And the maps are the analytic scene's
     (area-averaged texels) on the texels the ball sees: median relative error 0.7-0.8 %,
     relative L1 4.5-5.6 % (the lamp's rim, a discontinuity a face-8 texel straddles,
@@ -145,7 +145,7 @@ print(json.dumps({{
 def test_sharded_over_four_devices_matches_one_device():
     """A 4-device CPU mesh (XLA's host-platform device count, in a subprocess): the batch
     axis is split one photo per device, and the result is the single-device one (measured
-    2.4e-7 of the peak; asserted 1e-5). Three photos are padded to four and cut back."""
+    1.6-2.4e-7 of the peak; asserted 1e-5). Three photos are padded to four and cut back."""
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
     env["JAX_PLATFORMS"] = "cpu"
