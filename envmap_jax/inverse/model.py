@@ -95,7 +95,13 @@ class Ball(eqx.Module):
         cos = jnp.asarray(cos)
         if self.kind == "mirror":
             return jnp.broadcast_to(self.tint, cos.shape + (3,)).astype(cos.dtype)
-        return self.tint * fresnel_conductor(cos, self.eta, self.k)
+        return _conductor_reflectance(cos, self.tint, self.eta, self.k)
+
+
+@jax.jit
+def _conductor_reflectance(cos, tint, eta, k) -> Float[Array, "... 3"]:
+    """``tint * F(cos)`` of a conductor, one compiled program (host-side sample set-up)."""
+    return tint * fresnel_conductor(cos, eta, k)
 
 
 def parse_ball(spec: "str | Ball" = "chrome", tint=(1.0, 1.0, 1.0)) -> Ball:
@@ -204,10 +210,16 @@ def pinhole_camera(view: ProbeView):
 
 def pixel_rays(view: ProbeView, x: Float[Array, "..."], y: Float[Array, "..."]) -> Float[Array, "... 3"]:
     """Unit camera-frame rays through raster positions ``(x, y)`` (perspective views)."""
-    _, dirs = rays_from_raster(pinhole_camera(view), jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32), view.width, view.height)
-    return dirs
+    return _raster_rays(pinhole_camera(view), jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32),
+                        view.width, view.height)
 
 
+@functools.partial(jax.jit, static_argnames=("width", "height"))
+def _raster_rays(camera, x, y, width: int, height: int):
+    return rays_from_raster(camera, x, y, width, height)[1]
+
+
+@jax.jit
 def sphere_from_rim(rays: Float[Array, "N 3"]) -> tuple[Float[Array, "3"], Float[Array, ""]]:
     """Axis ``d`` and half-angle ``alpha`` of the cone of rays tangent to a sphere.
 
@@ -279,14 +291,26 @@ def sample_geometry(view: ProbeView, x: Float[Array, "..."], y: Float[Array, "..
     """
     x = jnp.asarray(x, jnp.float32)
     y = jnp.asarray(y, jnp.float32)
+    rot = np.eye(3, dtype=np.float32) if view.rotation is None else np.asarray(view.rotation, np.float32)
     if view.orthographic:
-        a, b, rho2 = orthographic_ab(view, x, y)
-        hit = rho2 <= 1.0
-        dirs = mirrorball_ab_to_dir(a, b)
-        cos = safe_sqrt(1.0 - rho2)
-    else:
-        dirs, cos, hit = _perspective_mirror(pinhole_camera(view), sphere_centre(view), x, y, view.width, view.height)
-    dirs = safe_normalize(dirs)
-    if view.rotation is not None:
-        dirs = jnp.einsum("ij,...j->...i", jnp.asarray(view.rotation, dirs.dtype), dirs)
-    return SampleGeometry(dirs, cos, hit)
+        c = view.circle
+        circle = np.asarray([c.cx, c.cy, c.r], np.float32)
+        return _orthographic_geometry(x, y, circle, rot)
+    dirs, cos, hit = _perspective_mirror(pinhole_camera(view), sphere_centre(view), x, y, view.width, view.height)
+    return _rotated(SampleGeometry(dirs, cos, hit), rot)
+
+
+# One compiled program each, with the outline and rotation as arguments (not constants),
+# so every photo of a batch, and every fresh process, reuses the same program.
+@jax.jit
+def _orthographic_geometry(x, y, circle: Float[Array, "3"], rot: Float[Array, "3 3"]) -> SampleGeometry:
+    a = (x - circle[0]) / circle[2]
+    b = (circle[1] - y) / circle[2]
+    rho2 = a * a + b * b
+    return _rotated(SampleGeometry(mirrorball_ab_to_dir(a, b), safe_sqrt(1.0 - rho2), rho2 <= 1.0), rot)
+
+
+@jax.jit
+def _rotated(geo: SampleGeometry, rot: Float[Array, "3 3"]) -> SampleGeometry:
+    dirs = jnp.einsum("ij,...j->...i", rot.astype(geo.dirs.dtype), safe_normalize(geo.dirs))
+    return SampleGeometry(dirs, geo.cos, geo.hit)

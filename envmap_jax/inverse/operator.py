@@ -22,6 +22,23 @@ from jaxtyping import Array, Float, Int
 from ..maps.cubemap import face_st, padded_faces
 from .samples import ProbeSamples
 
+# The operator is built on the host, once per photo and face size; each of these is one
+# compiled program instead of dozens of op-by-op dispatches (each a compilation, or a
+# cache load, in a fresh process).
+_padded_faces = jax.jit(padded_faces)
+_face_st = jax.jit(face_st)
+
+
+def _host_padded(faces: np.ndarray) -> np.ndarray:
+    """``padded_faces`` of a host array, on the host: one compiled program, or op by op
+    when called inside a trace (``edge_differences`` under a user's ``jit``), where the
+    jitted call would be staged into that trace instead of evaluated."""
+    try:
+        return np.asarray(_padded_faces(faces))
+    except jax.errors.TracerArrayConversionError:
+        with jax.ensure_compile_time_eval():
+            return np.asarray(padded_faces(jnp.asarray(faces)))
+
 class ProbeOperator(eqx.Module):
     """``A`` of :func:`render_samples` as a sparse (P x 6 S^2) matrix per channel, COO.
 
@@ -39,6 +56,7 @@ class ProbeOperator(eqx.Module):
     size: int = eqx.field(static=True)
 
 
+@functools.lru_cache(maxsize=16)
 def _pad_sources(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The padding of :func:`envmap_jax.maps.cubemap.padded_faces` as a sparse matrix:
     ``(pad_index, texel_index, weight)`` triplets, derived from ``padded_faces`` itself.
@@ -49,16 +67,15 @@ def _pad_sources(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     p = size + 2
     n = 6 * size * size
-    with jax.ensure_compile_time_eval():
-        ids = jnp.arange(n, dtype=jnp.float32).reshape(6, size, size, 1)
-        pad_ids = np.asarray(padded_faces(ids))[..., 0].reshape(-1)
-        corner_texels = np.array(
-            [(f * size + i) * size + j for f in range(6) for i in (0, size - 1) for j in (0, size - 1)]
-        )
-        corner_texels = np.unique(corner_texels)
-        onehot = np.zeros((n, corner_texels.size), np.float32)
-        onehot[corner_texels, np.arange(corner_texels.size)] = 1.0
-        pad_w = np.asarray(padded_faces(jnp.asarray(onehot.reshape(6, size, size, -1)))).reshape(6 * p * p, -1)
+    ids = np.arange(n, dtype=np.float32).reshape(6, size, size, 1)
+    pad_ids = _host_padded(ids)[..., 0].reshape(-1)
+    corner_texels = np.array(
+        [(f * size + i) * size + j for f in range(6) for i in (0, size - 1) for j in (0, size - 1)]
+    )
+    corner_texels = np.unique(corner_texels)
+    onehot = np.zeros((n, corner_texels.size), np.float32)
+    onehot[corner_texels, np.arange(corner_texels.size)] = 1.0
+    pad_w = _host_padded(onehot.reshape(6, size, size, -1)).reshape(6 * p * p, -1)
     ii, jj = np.meshgrid(np.arange(p), np.arange(p), indexing="ij")
     is_corner = ((ii == 0) | (ii == p - 1)) & ((jj == 0) | (jj == p - 1))
     is_corner = np.broadcast_to(is_corner, (6, p, p)).reshape(-1)
@@ -79,7 +96,7 @@ def _bilinear_taps(dirs: np.ndarray, size: int, interpolation: str = "bilinear")
     lookup (the arithmetic of ``lookup_cube``: ``x = s S + 1/2`` in the padded face), or
     with ``interpolation="area"`` the one texel each direction falls in (..., 1), weight 1
     (padded texel ``j`` is centred at ``x = j``, so the nearest one is ``round(x)``)."""
-    face, s, t = (np.asarray(a) for a in face_st(jnp.asarray(dirs, jnp.float32)))
+    face, s, t = (np.asarray(a) for a in _face_st(np.asarray(dirs, np.float32)))
     p = size + 2
     x = s.astype(np.float64) * size + 0.5
     y = t.astype(np.float64) * size + 0.5
@@ -148,6 +165,7 @@ def probe_operator(samples: ProbeSamples, size: int, interpolation: str = "bilin
     )
 
 
+@jax.jit
 def apply_operator(op: ProbeOperator, x: Float[Array, "6 S S 3"]) -> Float[Array, "P 3"]:
     """``A x``: the model value of every ball pixel (equal to :func:`render_samples`)."""
     flat = x.reshape(-1, x.shape[-1])
@@ -159,9 +177,8 @@ def edge_pair_array(size: int) -> np.ndarray:
     n = 6 * size * size
     # Non-corner border texels of the padded faces are exact copies of the neighbouring
     # face's edge texel, so padding a map of texel indices gives the neighbours across seams.
-    with jax.ensure_compile_time_eval():
-        ids = jnp.arange(n, dtype=jnp.float32).reshape(6, size, size, 1)
-        pad = np.asarray(padded_faces(ids))[..., 0].round().astype(np.int64)
+    ids = np.arange(n, dtype=np.float32).reshape(6, size, size, 1)
+    pad = _host_padded(ids)[..., 0].round().astype(np.int64)
     own = pad[:, 1:-1, 1:-1]
     nbrs = [pad[:, 1:-1, 2:], pad[:, 1:-1, :-2], pad[:, 2:, 1:-1], pad[:, :-2, 1:-1]]
     pairs = np.concatenate([np.stack([own.ravel(), nb.ravel()], -1) for nb in nbrs])

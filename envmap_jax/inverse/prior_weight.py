@@ -200,6 +200,11 @@ def discrepancy_search(run, x_init, lam_range, max_solves, *, target_factor: flo
     def miss(r):
         return abs(math.log(max(r["chi2"], 1e-30)) - target_of(r)) if r["finite"] else math.inf
 
+    # A later solve replaces the best one unless it is further from the target by more than
+    # float32 rounding of chi^2: where chi^2 = N is out of reach, chi^2 is flat near the
+    # floor, and the search's direction (toward the floor) must not hang on rounding.
+    tie = 1e-4
+
     def coord(chi2):
         # The search's ordinate: log chi^2, or log of its excess over the floor.
         if floor is None:
@@ -220,7 +225,7 @@ def discrepancy_search(run, x_init, lam_range, max_solves, *, target_factor: flo
     log_lam = min(max(math.log(start), lo), hi)
     x_cur, rec = run(math.exp(log_lam), x_init if best is None else best[0])
     pts.append((log_lam, rec["chi2"]))
-    if best is None or miss(rec) <= miss(best[1]):
+    if best is None or miss(rec) <= miss(best[1]) + tie:
         best = (x_cur, rec)
     target_chi2 = math.exp(target_of(rec))
     if floor_misfit is not None and math.isfinite(floor_misfit) and floor_misfit * rec["num_data"] < 0.95 * target_chi2:
@@ -258,6 +263,6 @@ def discrepancy_search(run, x_init, lam_range, max_solves, *, target_factor: flo
         log_lam = new
         x_cur, rec = run(math.exp(log_lam), x_cur)
         pts.append((log_lam, rec["chi2"]))
-        if miss(rec) <= miss(best[1]):
+        if miss(rec) <= miss(best[1]) + tie:
             best = (x_cur, rec)
     return best

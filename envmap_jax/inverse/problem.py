@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 from .data import ProbeData, map_scale
 from .operator import ProbeOperator, apply_operator, edge_differences, edge_pair_array, edge_pairs, probe_operator
@@ -123,6 +123,9 @@ def data_residual(x, args: SolveArgs):
     return jnp.where(args.censored, jnp.minimum(r, 0.0), r)
 
 
+_data_residual = jax.jit(data_residual)
+
+
 def prior_residual(x, args: SolveArgs, cfg: SolveConfig):
     d = edge_differences(x) / args.map_scale * jnp.sqrt(args.edge_w)
     if cfg.prior == "tv":
@@ -138,6 +141,7 @@ def residuals(z, args: SolveArgs, cfg: SolveConfig):
     return (r, prior_residual(x, args, cfg))
 
 
+@jax.jit
 def diag_majoriser(op: ProbeOperator, sigma) -> Float[Array, "6 S S 3"]:
     """Diagonal of ``A^T W A`` with ``W = 1 / sigma^2``: ``sum_p w_p A_pj^2`` (exact,
     from the sparse entries; one segment sum)."""
@@ -171,34 +175,49 @@ class Problem(NamedTuple):
     def args(self, lam) -> SolveArgs:
         """Solver arguments at prior weight ``lam``: the Jacobi scaling makes the
         Gauss-Newton matrix's diagonal uniform (``z`` is dimensionless, ~1)."""
-        lam = jnp.asarray(lam, jnp.float32)
-        ew = self.edge_weights()
-        pairs = edge_pairs(self.size)
-        n = 6 * self.size * self.size
-        # Diagonal of the weighted graph Laplacian: the sum of each texel's edge weights.
-        deg = jax.ops.segment_sum(jnp.concatenate([ew, ew]), jnp.concatenate([pairs[:, 0], pairs[:, 1]]), num_segments=n)
-        h = self.h_data + lam * deg.reshape(self.h_data.shape) / jnp.square(self.map_scale)
-        h_mean = jnp.mean(h)
-        scale = self.map_scale * jnp.sqrt(h_mean / jnp.maximum(h, 1e-12 * h_mean))
-        return SolveArgs(self.op, self.value, self.sigma, self.censored, scale, lam, 1e-3 * self.map_scale, self.map_scale, ew)
+        return _solve_args(self, jnp.asarray(lam, jnp.float32), edge_pair_array(self.size))
 
     def with_relative_prior(self, x: Float[Array, "6 S S 3"]) -> "Problem":
         """The prior made relative to the brightness of a first estimate ``x``:
         edge ``(i, j)`` weighted by ``w_ij = (s / (s + m_ij))^2``, ``m_ij = (x_i^+ + x_j^+) / 2``,
         ``s`` the map's radiance scale (module doc, ``"relative"`` prior)."""
-        pairs = edge_pairs(self.size)
-        flat = jnp.maximum(jnp.asarray(x, jnp.float32).reshape(-1, 3), 0.0)
-        m = 0.5 * (flat[pairs[:, 0]] + flat[pairs[:, 1]])
-        return self._replace(edge_w=jnp.square(self.map_scale / (self.map_scale + m)))
+        return self._replace(edge_w=_relative_edge_weights(jnp.asarray(x, jnp.float32), self.map_scale,
+                                                           edge_pair_array(self.size)))
+
+
+# Host-side set-up of each solve, one compiled program each (op by op, every call in a
+# fresh process would pay a compilation or cache load per operation). The edge pairs are
+# arguments, not constants: XLA would otherwise fold the whole Laplacian at compile time.
+@jax.jit
+def _solve_args(prob: Problem, lam: Float[Array, ""], pairs: Int[Array, "E 2"]) -> SolveArgs:
+    ew = jnp.ones((pairs.shape[0], 3), jnp.float32) if prob.edge_w is None else prob.edge_w
+    n = 6 * prob.size * prob.size
+    # Diagonal of the weighted graph Laplacian: the sum of each texel's edge weights.
+    deg = jax.ops.segment_sum(jnp.concatenate([ew, ew]), jnp.concatenate([pairs[:, 0], pairs[:, 1]]), num_segments=n)
+    h = prob.h_data + lam * deg.reshape(prob.h_data.shape) / jnp.square(prob.map_scale)
+    h_mean = jnp.mean(h)
+    scale = prob.map_scale * jnp.sqrt(h_mean / jnp.maximum(h, 1e-12 * h_mean))
+    return SolveArgs(prob.op, prob.value, prob.sigma, prob.censored, scale, lam, 1e-3 * prob.map_scale, prob.map_scale, ew)
+
+
+@jax.jit
+def _relative_edge_weights(x: Float[Array, "6 S S 3"], scale: Float[Array, ""], pairs: Int[Array, "E 2"]) -> Float[Array, "E 3"]:
+    flat = jnp.maximum(x.reshape(-1, 3), 0.0)
+    m = 0.5 * (flat[pairs[:, 0]] + flat[pairs[:, 1]])
+    return jnp.square(scale / (scale + m))
 
 
 def make_problem(data: ProbeData, size: int, interpolation: str = "bilinear") -> Problem:
     """Build the sparse operator for face ``size`` (``interpolation``: see
     :func:`~.operator.probe_operator`) and the solver's fixed arrays."""
     op = probe_operator(data.samples, size, interpolation)
-    refl = jnp.mean(data.samples.reflectance, axis=1)
-    return Problem(op, data.value, data.sigma, data.censored, diag_majoriser(op, data.sigma),
-                   map_scale(data.value, data.censored, refl))
+    h_data, scale = _problem_arrays(op, data.value, data.sigma, data.censored, data.samples.reflectance)
+    return Problem(op, data.value, data.sigma, data.censored, h_data, scale)
+
+
+@jax.jit
+def _problem_arrays(op: ProbeOperator, value, sigma, censored, reflectance):
+    return diag_majoriser(op, sigma), map_scale(value, censored, jnp.mean(reflectance, axis=1))
 
 
 def z_from_x(x, args: SolveArgs, positivity: bool):
@@ -231,7 +250,7 @@ def linearize_problem(problem: Problem, x: np.ndarray, loss: str = "l2", delta: 
     size = problem.size
     n = 6 * size * size
     args = problem.args(1.0)
-    r = np.asarray(data_residual(jnp.asarray(x, jnp.float32), args))
+    r = np.asarray(_data_residual(jnp.asarray(x, jnp.float32), args))
     censored = np.asarray(problem.censored)
     active = (~censored) | (r < 0)
     w = np.where(active, 1.0 / np.square(np.asarray(problem.sigma, np.float64)), 0.0)

@@ -97,7 +97,7 @@ def ball_samples(
     xs = jj[:, None] + offs[None, :, 0]
     ys = ii[:, None] + offs[None, :, 1]
     geo = sample_geometry(view, xs, ys)
-    keep = np.asarray(jnp.all(geo.hit, axis=-1))
+    keep = np.all(np.asarray(geo.hit), axis=-1)
     if not keep.any():
         raise SphereNotFoundError(f"sphere {tuple(c)} covers no whole pixel of the photo")
     idx = np.nonzero(keep)[0]
@@ -108,8 +108,8 @@ def ball_samples(
     return ProbeSamples(
         pixel=pixel,
         photo=photo,
-        dirs=geo.dirs[idx],
-        reflectance=ball.reflectance(geo.cos[idx]),
+        dirs=jnp.asarray(np.asarray(geo.dirs)[idx]),
+        reflectance=ball.reflectance(jnp.asarray(np.asarray(geo.cos)[idx])),
     )
 
 

@@ -88,6 +88,10 @@ def _solve_jit(z0, args: SolveArgs, cfg: SolveConfig):
     return sol.value, _stats(sol.value, args, cfg, sol.stats["num_steps"], ok)
 
 
+_z_from_x = jax.jit(z_from_x, static_argnums=2)
+_map_from_z = jax.jit(map_from_z, static_argnums=2)
+
+
 class MapFit(NamedTuple):
     """A fitted map and how it was obtained (see :func:`fit_map`)."""
 
@@ -164,8 +168,11 @@ def fit_map(
 
     def run(lam, x_start, c=cfg_linear):
         args = prob.args(lam)
-        z, st = _solve_jit(z_from_x(x_start, args, c.positivity), args, c)
-        x = map_from_z(z, args, c)
+        # "relative" and "smooth" differ only in the edge weights (data, not structure):
+        # one compiled program serves both.
+        key = c._replace(prior="smooth") if c.prior == "relative" else c
+        z, st = _solve_jit(_z_from_x(x_start, args, c.positivity), args, key)
+        x = _map_from_z(z, args, c)
         rec = {
             "prior_weight": float(lam), "chi2": float(st.chi2), "num_data": int(st.num_data), "steps": int(st.steps),
             "converged": bool(st.result_ok), "finite": bool(st.finite), "loss": float(st.loss),
