@@ -148,7 +148,9 @@ def _cli_photo(path: str, size: int, fov: float = 20.0):
     from envmap_jax.maps.procedural import default_sky
     from envmap_jax.testing import analytic_probe_photo
 
-    photo, view = analytic_probe_photo(default_sky(), size, fov, noise=0.003)
+    # 4x4 sub-pixel samples up to 1k; one per pixel above (a 4096^2 photo at 16 samples
+    # would hold 270 M float64 directions).
+    photo, view = analytic_probe_photo(default_sky(), size, fov, noise=0.003, supersample=4 if size <= 1024 else 1)
     io.write_image(path, np.asarray(photo.linear), bit_depth=32)
     return view.circle, float(np.median(np.asarray(photo.linear)))
 
@@ -222,7 +224,8 @@ def bench_cli(out_dir: str, photo_size: int, sizes: list[int], fov: float = 20.0
            "targets": {"first_call_s": {"target": 10.0, "measured": calls["first call (empty compile cache)"]["wall_s"]},
                        "second_call_s": {"target": 5.0, "measured": calls["second call (compiled)"]["wall_s"]}}}
     os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, "bench_fit_cli.json"), "w") as f:
+    name = "bench_fit_cli" if photo_size == 256 else f"bench_fit_cli_{photo_size}"
+    with open(os.path.join(out_dir, name + ".json"), "w") as f:
         json.dump(out, f, indent=1)
     try:
         import matplotlib
@@ -243,7 +246,7 @@ def bench_cli(out_dir: str, photo_size: int, sizes: list[int], fov: float = 20.0
         ax.set_title(f"{photo_size}^2 photo: time vs error over face sizes")
         ax.legend()
         fig.tight_layout()
-        fig.savefig(os.path.join(out_dir, "bench_fit_cli.png"), dpi=110)
+        fig.savefig(os.path.join(out_dir, name + ".png"), dpi=110)
     except Exception as exc:  # the plot is a convenience
         print("plot skipped:", exc)
     return out
@@ -262,7 +265,7 @@ def main():
     a = ap.parse_args()
     if a.cli or a.cli_only:
         print(f"whole fit calls, {a.cli_photo}^2 photo:")
-        bench_cli(a.out, a.cli_photo, [int(v) for v in a.cli_sizes.split(",")])
+        bench_cli(a.out, a.cli_photo, [int(v) for v in a.cli_sizes.split(",") if v])
         if a.cli_only:
             return
     results = {"device": str(jax.devices()[0]), "cores": os.cpu_count(), "problems": []}

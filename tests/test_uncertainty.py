@@ -55,3 +55,29 @@ def test_hutchinson_agrees_with_exact_and_unseen_is_uncertain():
     front = d[..., 2] > 0.5
     assert back.any()
     assert np.min(e[back]) > 10 * np.max(e[front])
+
+
+def test_coarse_std_tracks_the_exact_one_where_the_data_hold_the_map():
+    """coarse_posterior_std (the std of a face-S fit estimated on the face-S/2 problem and
+    spread x2 over the finer texels) against the exact std at S, on the texels the photo
+    determines: the same order, within a factor 1.5 for the middle 80 % (the scaling is
+    what the pixel count per texel gives; measured on the 256^2 bench photo: median 1.06,
+    10-90 % 0.81-1.29; here 0.90, 0.74-0.98)."""
+    from envmap_jax.inverse.uncertainty import coarse_posterior_std, observed_texels
+
+    truth = procedural_sky(16)
+    view = ProbeView(96, 96, SphereCircle(48, 48, 44), None)
+    smp = ball_samples(view, parse_ball("chrome"), spp=2)
+    y = render_samples(truth, smp)
+    data = F.ProbeData(smp, y, jnp.full_like(y, 0.01), jnp.zeros(y.shape, bool))
+    prob = F.make_problem(data, 16)
+    ex, _ = posterior_std(prob, truth, 1e-2, loss="l2", method="exact")
+    co, label = coarse_posterior_std(prob, data, truth, 1e-2, 8, loss="l2")
+    assert "at face 8" in label and co.faces.shape == ex.faces.shape
+    e, c = np.asarray(ex.faces, np.float64), np.asarray(co.faces, np.float64)
+    seen = observed_texels(e, truth.faces)
+    assert seen.mean() > 0.5
+    ratio = c.mean(-1)[seen] / e.mean(-1)[seen]
+    lo, med, hi = np.percentile(ratio, [10, 50, 90])
+    print("coarse / exact std on observed texels: 10/50/90 %", lo, med, hi)
+    assert 1 / 1.5 < lo and hi < 1.5 and 0.8 < med < 1.25

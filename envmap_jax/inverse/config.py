@@ -71,7 +71,9 @@ class FitConfig:
     ``prior_weight`` (a number or a rule: ``"auto"``, ``"discrepancy"``,
     ``"model_error"``, ``"gcv"``, ``"misfit"``; :func:`~.solve.fit_map`), ``prior_range`` (the search's bounds),
     ``max_solves``, ``solver`` (``"gn"`` or ``"lm"``), ``delta`` (robust loss scale, in
-    units of sigma), ``uncertainty`` (per-texel posterior std), ``progress``.
+    units of sigma), ``uncertainty`` (per-texel posterior std), ``uncertainty_max_face``
+    (above this face the std is estimated on this face's problem and spread over the finer
+    texels: :func:`~.uncertainty.coarse_posterior_std`), ``progress``.
     """
 
     ball: object = "chrome"
@@ -87,7 +89,7 @@ class FitConfig:
     model_error: float = 0.02
     spp: int = 2
     margin: Union[float, None] = None
-    max_radius: int = 192
+    max_radius: int = 448
     pixels_per_texel: float = 8.0
     min_pixels_per_texel: float = 1.0
     response: Union[Response, float] = "srgb"
@@ -100,6 +102,7 @@ class FitConfig:
     solver: Solver = "gn"
     delta: float = 3.0
     uncertainty: bool = True
+    uncertainty_max_face: int = 64
     progress: bool = False
 
     def __post_init__(self):
@@ -131,7 +134,7 @@ class FitConfig:
         sizes = tuple(int(s) for s in self.face_sizes)
         if not sizes or sorted(sizes) != list(sizes) or sizes[0] < 1:
             raise ValueError(f"face_sizes must be increasing positive integers; got {self.face_sizes}")
-        for name in ("spp", "max_radius", "max_solves"):
+        for name in ("spp", "max_radius", "max_solves", "uncertainty_max_face"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{name} must be a positive integer; got {v!r}")

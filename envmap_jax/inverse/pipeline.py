@@ -49,7 +49,7 @@ from .resolution import choose_cube_size, glossy_face_size, texel_window
 from .roughness import fit_roughness
 from .samples import ProbeSamples, ball_samples
 from .solve import fit_map
-from .uncertainty import posterior_std
+from .uncertainty import coarse_posterior_std, posterior_std
 
 
 class FitResult(NamedTuple):
@@ -501,7 +501,14 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
         cube = fit.cube
         std, method = (None, None)
         if cfg.uncertainty:
-            std, method = posterior_std(fit.problem, fit.cube, fit.prior_weight, loss=loss, delta=cfg.delta)
+            if face.size > cfg.uncertainty_max_face and face.size % cfg.uncertainty_max_face == 0:
+                # A sparse factorisation of the finest map's Hessian takes minutes at face
+                # 128 and above; its coarse version costs about a second.
+                std, method = coarse_posterior_std(fit.problem, data, fit.cube, fit.prior_weight,
+                                                   cfg.uncertainty_max_face, interpolation=interp, loss=loss,
+                                                   delta=cfg.delta)
+            else:
+                std, method = posterior_std(fit.problem, fit.cube, fit.prior_weight, loss=loss, delta=cfg.delta)
         cube, details["clipped_lights"] = _clipped_lights(cube, loc, ball, face.size, grey, found)
         model_val = np.asarray(apply_operator(search.problem.op, fit.cube.faces))
         pw = _prior_weight_choice(fit.prior_weight, fit.rule, fit.gcv, cfg, found)

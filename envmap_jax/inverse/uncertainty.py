@@ -20,7 +20,8 @@ import numpy as np
 import scipy.sparse.linalg as spla
 
 from ..maps.cubemap import CubeMap
-from .problem import Problem, linearize_problem, sparse_identity
+from .data import ProbeData
+from .problem import Problem, linearize_problem, make_problem, sparse_identity
 
 def posterior_std(
     problem: Problem,
@@ -63,6 +64,51 @@ def posterior_std(
     std = np.sqrt(np.maximum(var, 0.0)).reshape(6, size, size, 3).astype(np.float32)
     label = method if method == "exact" else f"hutchinson-{probes}"
     return CubeMap(std), label
+
+def box_reduce(faces: np.ndarray, size: int) -> np.ndarray:
+    """A (6, S, S, C) map as (6, size, size, C): the mean of each k x k block, k = S / size."""
+    f = np.asarray(faces, np.float64)
+    k = f.shape[1] // size
+    return f.reshape(6, size, k, size, k, f.shape[-1]).mean(axis=(2, 4))
+
+
+def coarse_posterior_std(
+    problem: Problem,
+    data: ProbeData,
+    cube: CubeMap,
+    prior_weight: float,
+    size: int,
+    *,
+    interpolation: str = "bilinear",
+    loss: str = "huber",
+    delta: float = 3.0,
+    probes: int = 48,
+    seed: int = 0,
+) -> tuple[CubeMap, str]:
+    """:func:`posterior_std` of a face-``S`` fit estimated on the face-``size`` problem
+    (``size`` dividing ``S``), for maps whose sparse factorisation would take minutes.
+
+    The same data, prior weight and prior (the relative prior's weights taken from the
+    fitted map box-reduced to ``size``), linearised at that reduced map; each coarse
+    texel's std is given to the ``k x k`` texels it covers, times ``k`` (``k = S / size``):
+    a texel ``k`` times finer sees ``k^2`` times fewer pixels, so where the data hold it
+    its variance is ``k^2`` times larger. Where only the prior holds a texel (directions
+    the ball does not show) this scaling is a rough guide, not the posterior. Returns the
+    std (face ``S``) and the method label.
+    """
+    fine = problem.size
+    if fine % size or size >= fine:
+        raise ValueError(f"size {size} must divide the problem's face {fine} and be smaller")
+    k = fine // size
+    x = box_reduce(np.asarray(cube.faces), size)
+    coarse = make_problem(data, size, interpolation)
+    if problem.edge_w is not None:
+        coarse = coarse.with_relative_prior(x.astype(np.float32))
+    std, label = posterior_std(coarse, CubeMap(x.astype(np.float32)), prior_weight, loss=loss, delta=delta,
+                               probes=probes, seed=seed)
+    up = np.repeat(np.repeat(np.asarray(std.faces), k, axis=1), k, axis=2) * k
+    return CubeMap(up.astype(np.float32)), f"{label} at face {size}, each std given to its {k}x{k} texels x{k}"
+
 
 def observed_texels(std, value, threshold: float = 0.1) -> np.ndarray:
     """Texels (6, S, S) the photo determines: posterior std (mean over channels) below
