@@ -35,14 +35,13 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 from scipy.optimize import nnls
-from skimage.measure import label
 
 from ..errors import SphereNotFoundError
 from ..lighting.irradiance import irradiance
 from ..maps.cubemap import CubeMap, face_st, texel_solid_angles
 from ..maps.sphere import safe_sqrt
 from .model import Ball, ProbeView, SphereCircle, orthographic_ab, perspective_hit, pinhole_camera, sample_geometry, sphere_centre
-from .photo import Photo
+from .photo import CLIPPED_INNER, Photo, clipped_regions, mirror_pixel_solid_angle
 
 
 @dataclass(frozen=True)
@@ -103,23 +102,19 @@ def _texel_mask(dirs: np.ndarray, size: int) -> np.ndarray:
     return mask
 
 
-def clipped_lights(view: ProbeView, photo: Photo, ball: Ball, size: int, inner: float = 0.97) -> tuple[ClippedLight, ...]:
-    """The connected clipped regions on the chrome ball of ``view`` in ``photo`` (8-connected,
-    a pixel counts when any channel is clipped), each with its direction, the texels of a
-    face-``size`` map it covers and the power its pixels prove (module doc).
-
-    Only pixels within ``inner`` of the outline radius count: the rim compresses the whole
-    cap behind the ball into a ring a pixel or two wide, where a pixel mixes directions tens
-    of degrees apart (and the ball's edge with the background).
+def clipped_lights(view: ProbeView, photo: Photo, ball: Ball, size: int,
+                   inner: float = CLIPPED_INNER) -> tuple[ClippedLight, ...]:
+    """The clipped regions on the chrome ball of ``view`` in ``photo``
+    (:func:`~.photo.clipped_regions`), each with its direction, the texels of a face-``size``
+    map it covers and the power its pixels prove: ``sum value / F(cos) * 4 / r^2``, the
+    bound of :func:`~.photo.clipped_light_bound` with the ball's Fresnel per pixel (module
+    doc).
 
     Returns lights sorted by decreasing bound (the brightest first); empty when nothing on
     the ball is clipped.
     """
-    clipped = np.asarray(photo.clipped).any(axis=-1)
-    yy, xx = np.mgrid[: photo.height, : photo.width] + 0.5
     c = view.circle
-    on_ball = np.hypot(xx - c.cx, yy - c.cy) < inner * c.r
-    lab = label(clipped & on_ball, connectivity=2)
+    lab = clipped_regions(photo, (c.cx, c.cy, c.r), inner)
     if lab.max() == 0:
         return ()
     iy, ix = np.nonzero(lab)
@@ -129,7 +124,7 @@ def clipped_lights(view: ProbeView, photo: Photo, ball: Ball, size: int, inner: 
     refl = np.asarray(ball.reflectance(geo.cos), np.float64).reshape(-1, 3)
     level = np.asarray(photo.linear, np.float64)[iy, ix]
     omega = np.asarray(texel_solid_angles(size), np.float64)
-    per_pixel_sr = 4.0 / float(c.r) ** 2
+    per_pixel_sr = mirror_pixel_solid_angle(c.r)
     lights = []
     for k in range(1, int(lab.max()) + 1):
         sel = (lab[iy, ix] == k) & hit

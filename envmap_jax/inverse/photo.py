@@ -32,6 +32,7 @@ from typing import Literal, NamedTuple, Sequence
 import equinox as eqx
 import numpy as np
 from jaxtyping import Array, Bool, Float
+from skimage.measure import label
 
 from ..errors import PhotoError, ShapeError
 from ..io import read_image
@@ -564,36 +565,51 @@ class ClippedLightBound(NamedTuple):
                 "centre_px": list(self.centre_px), "clip_level": list(self.clip_level), "message": self.message}
 
 
+#: Clipped pixels count within this fraction of the outline radius: the rim compresses the
+#: cap behind the ball into a ring a pixel or two wide, where a pixel mixes directions tens of
+#: degrees apart (and the ball's edge with the background).
+CLIPPED_INNER = 0.97
+
+
+def mirror_pixel_solid_angle(radius: float) -> float:
+    """Solid angle (sr) one pixel sees on an orthographic mirror ball of ``radius`` pixels:
+    the disc maps onto the whole sphere with ``dOmega = 4 dA`` (:mod:`envmap_jax.maps.probe_maps`),
+    so ``4 / r^2``."""
+    return 4.0 / float(radius) ** 2
+
+
+def clipped_regions(photo: Photo, circle, inner: float = CLIPPED_INNER) -> np.ndarray:
+    """Connected clipped regions on the ball: (H, W) int labels, 0 off them, 1..n each
+    region (8-connected; a pixel counts when any channel is clipped and its centre lies
+    within ``inner`` of the radius of ``circle`` = ``(cx, cy, r)`` pixels)."""
+    cx, cy, r = (float(v) for v in circle)
+    yy, xx = np.mgrid[0 : photo.height, 0 : photo.width] + 0.5
+    on_ball = np.hypot(xx - cx, yy - cy) < inner * r
+    return np.asarray(label(np.asarray(photo.clipped).any(axis=-1) & on_ball, connectivity=2))
+
+
 def clipped_light_bound(photo: Photo, circle, *, reflectance: float | Sequence[float] = 1.0,
-                        margin: float = 0.98) -> ClippedLightBound | None:
+                        inner: float = CLIPPED_INNER) -> ClippedLightBound | None:
     """The lower bound on the power of the brightest light that clips on the ball (None
     when no pixel on the ball is censored).
 
     Censored pixels are lower bounds (:class:`Photo`): the radiance they see is at least
     ``value / F`` (``F`` the ball's reflectance, ``reflectance``; 1 for a mirror, ~0.6 for
-    chrome at normal incidence: give the ball's, a lower ``F`` raises the bound). On an
-    orthographic mirror ball every pixel sees the same solid angle, ``dOmega = 4 / r^2``
-    (the disc of radius ``r`` pixels maps onto the whole sphere, ``dOmega = 4 dA`` in units
-    of the radius; :mod:`envmap_jax.maps.probe_maps`), so a connected clipped region of
-    ``n`` pixels holds a light of power at least ``sum value / F * 4 / r^2``. The brightest
-    light is the region with the largest bound. ``circle``: ``(cx, cy, r)`` pixels;
-    pixels within ``margin`` of the radius count (the rim's pixels see more than their share).
+    chrome at normal incidence: give the ball's, a lower ``F`` raises the bound). Each
+    pixel sees :func:`mirror_pixel_solid_angle`, so a region of :func:`clipped_regions`
+    holds a light of power at least ``sum value / F * 4 / r^2`` (a clipped channel at its
+    clip value, the others at their measured value: also at least what the light gives
+    there). The brightest light is the region with the largest bound (luminance).
+    :func:`~envmap_jax.inverse.grey_ball.clipped_lights` is the same bound per region, with
+    the ball's Fresnel per pixel and the map texels each region covers.
     """
-    from scipy.ndimage import label
-
-    cx, cy, r = (float(v) for v in circle)
-    h, w = photo.height, photo.width
-    yy, xx = np.mgrid[0:h, 0:w] + 0.5
-    on_ball = np.hypot(xx - cx, yy - cy) < margin * r
-    clipped = np.asarray(photo.clipped).any(axis=-1) & on_ball
-    if not clipped.any():
+    lab = clipped_regions(photo, circle, inner)
+    n = int(lab.max())
+    if n == 0:
         return None
-    lab, n = label(clipped, structure=np.ones((3, 3)))
     lin = np.asarray(photo.linear, np.float64)
     refl = np.broadcast_to(np.asarray(reflectance, np.float64), (3,))
-    d_omega = 4.0 / (r * r)
-    # per region: the bound sums every pixel of it (a clipped channel at its clip value, the
-    # others at their measured value: also at least what the light gives there)
+    d_omega = mirror_pixel_solid_angle(float(circle[2]))
     sums = np.stack([np.bincount(lab.ravel(), weights=lin[..., c].ravel(), minlength=n + 1)[1:] for c in range(3)], -1)
     power = sums / refl * d_omega
     lum = power @ np.array([0.2126, 0.7152, 0.0722])
