@@ -21,7 +21,7 @@ radiance error over the texels the photo determines (a Pareto plot,
 results/bench_fit_cli.png; JSON results/bench_fit_cli.json), beside the default
 (``--size auto``) call's choice.
 
-    python scripts/bench_fit.py [--photo 512] [--size 64] [--quick] [--cli] [--cli-only]
+    python scripts/bench_fit.py [--photo 512] [--size 64] [--quick] [--cli] [--cli-only] [--uncertainty]
                                 [--cli-photo 256] [--cli-sizes 8,16,32,64]
 """
 
@@ -252,6 +252,43 @@ def bench_cli(out_dir: str, photo_size: int, sizes: list[int], fov: float = 20.0
     return out
 
 
+def bench_uncertainty(out_dir: str, photo_size: int = 256, fov: float = 20.0) -> dict:
+    """The coarse posterior std (``coarse_posterior_std``, used above ``uncertainty_max_face``)
+    against the exact one: the photo's auto fit (face 64) with its std computed exactly and
+    estimated from face 32; the ratio over the texels the exact std calls observed."""
+    import dataclasses
+    import tempfile
+
+    from envmap_jax.inverse import FitConfig, fit_probe
+    from envmap_jax.inverse.uncertainty import observed_texels
+
+    path = os.path.join(tempfile.mkdtemp(prefix="bench_fit_unc_"), "ball.exr")
+    circle, _ = _cli_photo(path, photo_size, fov)
+    sphere = (circle.cx, circle.cy, circle.r)
+    exact = fit_probe(path, sphere=sphere, fov=fov)
+    face = exact.report.to_dict()["face"]["size"]
+    t0 = time.perf_counter()
+    coarse = fit_probe(path, dataclasses.replace(FitConfig(), uncertainty_max_face=face // 2), sphere=sphere, fov=fov)
+    e = np.asarray(exact.uncertainty.faces, np.float64).mean(-1)
+    c = np.asarray(coarse.uncertainty.faces, np.float64).mean(-1)
+    seen = observed_texels(np.asarray(exact.uncertainty.faces), exact.map.faces)
+    ratio = c[seen] / e[seen]
+    out = {"photo": photo_size, "face": face, "coarse_face": face // 2,
+           "methods": [exact.report.to_dict()["uncertainty"], coarse.report.to_dict()["uncertainty"]],
+           "uncertainty_s": {"exact": exact.report.time_s["uncertainty"], "coarse": coarse.report.time_s["uncertainty"]},
+           "observed_fraction": float(seen.mean()),
+           "ratio_coarse_over_exact": {"p10": float(np.percentile(ratio, 10)), "median": float(np.median(ratio)),
+                                       "p90": float(np.percentile(ratio, 90))},
+           "unobserved_median_ratio": float(np.median(c[~seen] / e[~seen])) if (~seen).any() else None,
+           "wall_s": time.perf_counter() - t0}
+    print(f"  coarse / exact std on observed texels: median {out['ratio_coarse_over_exact']['median']:.3f}, "
+          f"10-90 % {out['ratio_coarse_over_exact']['p10']:.3f}-{out['ratio_coarse_over_exact']['p90']:.3f}")
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, "bench_fit_uncertainty.json"), "w") as f:
+        json.dump(out, f, indent=1)
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--photo", type=int, default=512)
@@ -260,9 +297,14 @@ def main():
     ap.add_argument("--out", default="results", help="folder for bench_fit.json / .png")
     ap.add_argument("--cli", action="store_true", help="also time whole `envmap-jax fit` calls (fresh processes)")
     ap.add_argument("--cli-only", action="store_true", help="only the whole-call timings")
+    ap.add_argument("--uncertainty", action="store_true", help="only the coarse-vs-exact posterior std check")
     ap.add_argument("--cli-photo", type=int, default=256)
     ap.add_argument("--cli-sizes", default="8,16,32,64")
     a = ap.parse_args()
+    if a.uncertainty:
+        print("posterior std, coarse against exact:")
+        bench_uncertainty(a.out)
+        return
     if a.cli or a.cli_only:
         print(f"whole fit calls, {a.cli_photo}^2 photo:")
         bench_cli(a.out, a.cli_photo, [int(v) for v in a.cli_sizes.split(",") if v])
