@@ -42,7 +42,7 @@ import scipy.sparse as sp
 from jaxtyping import Array, Bool, Float, Int
 
 from .data import ProbeData, map_scale
-from .operator import ProbeOperator, apply_operator, edge_differences, edge_pair_array, edge_pairs, probe_operator
+from .operator import ProbeOperator, apply_operator, edge_differences, edge_pair_array, probe_operator
 
 def robust_residual(r: Float[Array, "..."], loss: str, delta: float) -> Float[Array, "..."]:
     """``sign(r) sqrt(2 rho(r))`` for ``rho`` = l2 (``r^2 / 2``), Huber or Cauchy at scale ``delta``.
