@@ -43,7 +43,7 @@ def reference_problem(photo, circle, group: B.GroupFit, size: int, config: F.Fit
     one by one (canonical photo -> samples -> data -> make_problem)."""
     canon, view = B.canonical_photo(photo, F.SphereCircle(*circle), group.radius)
     smp = F.ball_samples(view, F.parse_ball(config.ball), spp=config.spp, margin=group.margin, face_size=size)
-    data = F.probe_data(canon, smp, model_error=config.model_error, window=texel_window(group.radius, size))
+    data = F.probe_data(canon, smp, model_error=config.provisional_model_error, window=texel_window(group.radius, size))
     return F.make_problem(data, size, group.interpolation)
 
 

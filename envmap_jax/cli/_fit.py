@@ -112,8 +112,11 @@ def fit_config_from_args(args):
         if not (prior_weight >= 0 and math.isfinite(prior_weight)):
             raise UsageError("--prior-weight must be auto, discrepancy, model_error, gcv, misfit or a number >= 0; "
                              f"got {args.prior_weight!r}")
-    if not (args.model_error >= 0 and math.isfinite(args.model_error)):
-        raise UsageError(f"--model-error must be a number >= 0; got {args.model_error}")
+    model_error = args.model_error
+    if model_error != "auto":
+        model_error = floats(model_error, 1, "--model-error")[0]
+        if not (model_error >= 0 and math.isfinite(model_error)):
+            raise UsageError(f"--model-error must be auto or a number >= 0; got {args.model_error!r}")
     roughness = None
     if args.roughness is not None:
         roughness = "fit" if args.roughness == "fit" else floats(args.roughness, 1, "--roughness")[0]
@@ -125,7 +128,7 @@ def fit_config_from_args(args):
         raise UsageError("--sh-order and --lights apply to --model sh")
     try:
         return FitConfig(ball=args.ball, roughness=roughness, model=args.model, sh_order=sh_order, num_lights=lights,
-                         size=size, orthographic=True if args.orthographic else None, model_error=args.model_error,
+                         size=size, orthographic=True if args.orthographic else None, model_error=model_error,
                          loss=args.loss, prior_weight=prior_weight, progress=args.progress)
     except ValueError as e:
         raise UsageError(str(e)) from None
@@ -284,11 +287,12 @@ def add_fit_parser(sub) -> None:
                    help="put the map in the world frame: the camera's orientation in degrees (R_y R_x R_z, "
                         "camera-to-world; a camera looking straight up is 0,90,0; docs/conventions.md)")
     s.add_argument("--report", default=None, metavar="F", help="JSON report of the fit")
-    s.add_argument("--model-error", type=finite_float, default=0.02,
-                   help="model error relative to the local maximum, added to the noise (default 0.02)")
+    s.add_argument("--model-error", default="auto",
+                   help="model error relative to the local maximum, added to the noise: auto (estimated from the "
+                        "least-smoothed fit; the report says what) or a number")
     s.add_argument("--loss", default="auto", choices=["auto", "l2", "huber", "cauchy"],
                    help="data loss (auto: l2; a robust loss drops a sun's energy, and several views' photographers are masked)")
     s.add_argument("--prior-weight", default="auto", metavar="W",
-                   help="smoothness weight: auto (discrepancy principle; the smallest weight, with a warning, where chi2 = N is out of reach), discrepancy, model_error (discrepancy with the model error estimated from the least-smoothed fit), gcv, misfit, or a number")
+                   help="smoothness weight: auto (discrepancy principle on the estimated noise: chi2 = chi2_0 + dof; with a given --model-error, chi2 = N, the smallest weight with a warning where that is out of reach), discrepancy, model_error (discrepancy with the model error estimated from the least-smoothed fit), gcv, misfit, or a number")
     s.add_argument("--progress", action="store_true", help="print the solver's progress")
     s.set_defaults(func=cmd_fit)

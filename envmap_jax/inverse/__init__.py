@@ -12,6 +12,7 @@ Modules, each depending only on those listed before it (and on ``maps``, ``light
   operator and the texel graph), ``data`` (values, noise, censoring);
 * ``problem`` (residuals, priors, losses; the linearised normal equations);
 * ``uncertainty`` (posterior std), ``prior_weight`` (discrepancy, GCV, misfit rules),
+  ``noise_level`` (the model error estimated from a least-smoothed fit),
   ``roughness`` (a glossy ball's roughness), ``alignment`` (a view's rotation and
   exposure against a reference map), ``parametric`` (SH plus spherical-Gaussian lights);
 * ``solve`` (``fit_map``: one map at a fixed or chosen prior weight);
@@ -36,6 +37,8 @@ from .grey_ball import fit_clipped_powers as fit_clipped_powers
 from .grey_ball import grey_ball_rows as grey_ball_rows
 from .noise import NoiseEstimate as NoiseEstimate
 from .noise import estimate_photo_noise as estimate_photo_noise
+from .noise_level import NoiseLevel as NoiseLevel
+from .noise_level import estimate_noise_level as estimate_noise_level
 from .photo import BracketMerge as BracketMerge
 from .photo import CameraChoice as CameraChoice
 from .photo import ClippedLightBound as ClippedLightBound
@@ -113,9 +116,9 @@ __all__ = [
     "Ellipse", "fit_ellipse", "score_circles", "ClippedLight", "GreyBall", "GreyBallFit", "clipped_lights", "fit_clipped_powers", "grey_ball_rows", "NoiseEstimate", "estimate_photo_noise", "BracketMerge", "CameraChoice", "ClippedLightBound", "camera_from_exif", "clipped_light_bound", "merge_exposures", "BracketRegistration", "locate_brackets", "CameraResponse", "recover_response",
     "Ball", "FitConfig", "FitReport", "FitResult", "MapFit", "MultiViewFit", "ParametricEnv", "ParametricFit", "ParametricSelection", "Photo",
     "Problem", "ProbeData", "ProbeOperator", "ProbeSamples", "ProbeView", "RelativeCG", "RoughnessFit",
-    "SphereCircle", "SphereDetection", "ViewOverlapError", "apply_operator", "ball_samples", "check_rotation",
+    "NoiseLevel", "SphereCircle", "SphereDetection", "ViewOverlapError", "apply_operator", "ball_samples", "check_rotation",
     "choose_cube_size", "concat_data", "cube_size_for", "detect_sphere", "downsample_photo", "edge_differences",
-    "edge_pairs", "estimate_noise", "estimate_rotation", "fit_map", "fit_parametric", "fit_probe", "fit_roughness",
+    "edge_pairs", "estimate_noise", "estimate_noise_level", "estimate_rotation", "fit_map", "fit_parametric", "fit_probe", "fit_roughness",
     "fit_views", "glossy_face_size", "glossy_samples", "linearize", "load_photo", "make_problem", "merge_brackets",
     "parse_ball", "photo_from_array", "posterior_std", "probe_data", "probe_operator", "refine_rotation",
     "render_parametric", "render_probe", "render_samples", "robust_residual", "rotation_angle_deg",

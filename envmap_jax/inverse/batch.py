@@ -421,7 +421,7 @@ def _prepare(photo: Photo, sphere, cfg: FitConfig, max_radius: int, ball) -> _Pr
 def _data_rows(prepared: Sequence[_Prepared], samples: ProbeSamples, cfg: FitConfig, radius: int, size: int):
     """Values, noise and censoring (b, P, 3) of the group's photos on the shared samples."""
     window = texel_window(radius, size)
-    rows = [probe_data(p.photo, samples, model_error=cfg.model_error, window=window) for p in prepared]
+    rows = [probe_data(p.photo, samples, model_error=cfg.provisional_model_error, window=window) for p in prepared]
     return tuple(np.stack([np.asarray(getattr(d, f)) for d in rows]) for f in ("value", "sigma", "censored"))
 
 

@@ -61,7 +61,10 @@ class FitConfig:
       holds a source far brighter than the rest, bilinear otherwise).
     * ``orthographic``: None (perspective when a field of view is known), True or False.
 
-    Data: ``model_error`` (relative to the local maximum, added to the noise),
+    Data: ``model_error`` (relative to the local maximum, added to the noise; ``"auto"``:
+    estimated from the least-smoothed fit at the face chosen, :mod:`.noise_level`, with
+    :attr:`provisional_model_error` for the face search and for the paths that do not
+    estimate it: several views, batches, the parametric model),
     ``spp`` (sub-pixel samples per side), ``margin`` (pixels inside the outline; None:
     1 for a detected outline, 0.5 for a given one), ``max_radius`` (the ball radius the
     working photo is reduced to at most, pixels), ``response`` and ``clip_level`` of
@@ -86,7 +89,7 @@ class FitConfig:
     face_criterion: Literal["gcv", "cap"] = "gcv"
     interpolation: InterpolationChoice = "auto"
     orthographic: Union[bool, None] = None
-    model_error: float = 0.02
+    model_error: Union[float, Literal["auto"]] = "auto"
     spp: int = 2
     margin: Union[float, None] = None
     max_radius: int = 448
@@ -122,8 +125,10 @@ class FitConfig:
             _check_literal("prior_weight", self.prior_weight, PriorRule)
         elif not (float(self.prior_weight) >= 0 and math.isfinite(float(self.prior_weight))):
             raise ValueError(f"prior_weight must be a rule or a number >= 0; got {self.prior_weight!r}")
-        if not (self.model_error >= 0 and math.isfinite(self.model_error)):
-            raise ValueError(f"model_error must be a number >= 0; got {self.model_error}")
+        me = self.model_error
+        if not (me == "auto" or (isinstance(me, (int, float)) and not isinstance(me, bool) and me >= 0
+                                 and math.isfinite(me))):
+            raise ValueError(f"model_error must be 'auto' or a number >= 0; got {me!r}")
         r = self.roughness
         if r is not None and not (r == "fit" or (isinstance(r, (int, float)) and not isinstance(r, bool)
                                                   and 0.0 <= float(r) <= 1.0)):
@@ -145,6 +150,12 @@ class FitConfig:
         if unknown:
             raise TypeError(f"unknown FitConfig field(s): {', '.join(unknown)}")
         return dataclasses.replace(self, **changes)
+
+    @property
+    def provisional_model_error(self) -> float:
+        """``model_error`` as a number: the given one, or 0.02 for ``"auto"`` (what the face
+        search compares levels under, before the estimate)."""
+        return 0.02 if self.model_error == "auto" else float(self.model_error)
 
     @property
     def data_loss(self) -> Loss:

@@ -31,6 +31,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -93,12 +94,23 @@ class GreyBallFit(NamedTuple):
     num_pixels: int
 
 
-def _texel_mask(dirs: np.ndarray, size: int) -> np.ndarray:
-    face, s, t = face_st(jnp.asarray(dirs, jnp.float32))
+_face_st = jax.jit(face_st)
+
+
+def _texels_of(dirs: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(face, row, col) of the face-``size`` texel each direction (N, 3) falls in: one
+    compiled call for every pixel of every region (per region, eagerly, each region's
+    length would compile its own programs)."""
+    face, s, t = _face_st(jnp.asarray(dirs, jnp.float32))
     col = np.clip((np.asarray(s) * size).astype(int), 0, size - 1)
     row = np.clip((np.asarray(t) * size).astype(int), 0, size - 1)
+    return np.asarray(face), row, col
+
+
+def _texel_mask(texels: tuple[np.ndarray, np.ndarray, np.ndarray], sel: np.ndarray, size: int) -> np.ndarray:
+    face, row, col = texels
     mask = np.zeros((6, size, size), bool)
-    mask[np.asarray(face), row, col] = True
+    mask[face[sel], row[sel], col[sel]] = True
     return mask
 
 
@@ -125,6 +137,7 @@ def clipped_lights(view: ProbeView, photo: Photo, ball: Ball, size: int,
     level = np.asarray(photo.linear, np.float64)[iy, ix]
     omega = np.asarray(texel_solid_angles(size), np.float64)
     per_pixel_sr = mirror_pixel_solid_angle(c.r)
+    texels = _texels_of(dirs, size)
     lights = []
     for k in range(1, int(lab.max()) + 1):
         sel = (lab[iy, ix] == k) & hit
@@ -132,7 +145,7 @@ def clipped_lights(view: ProbeView, photo: Photo, ball: Ball, size: int,
             continue
         d = dirs[sel].mean(axis=0)
         d = d / np.linalg.norm(d)
-        tex = _texel_mask(dirs[sel], size)
+        tex = _texel_mask(texels, sel, size)
         bound = (level[sel] / np.maximum(refl[sel], 1e-6)).sum(axis=0) * per_pixel_sr
         lights.append(ClippedLight(d, tex, float(omega[tex].sum()), bound, bound.copy(), "lower bound", int(sel.sum())))
     return tuple(sorted(lights, key=lambda l: -float(l.lower_bound.sum())))

@@ -264,7 +264,7 @@ def fit_views(
     reference_prior_weight: float = 1e-2,
     loss: str = DEFAULTS.data_loss,
     rotation_loss: str = "cauchy",
-    model_error: float = DEFAULTS.model_error,
+    model_error: float = DEFAULTS.provisional_model_error,
     rotation_model_error: float = 0.1,
     spp: int = DEFAULTS.spp,
     margin: float = 0.5,

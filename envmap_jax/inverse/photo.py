@@ -533,11 +533,17 @@ def local_max_noise(linear, sigma, relative: float, window: int) -> np.ndarray:
     *own* value trusts the dark pixels around a sun 1000x more than the sun and pushes the
     sun's texel down: measured, 70 % of a clear-sky map's power was lost that way.
     """
+    loc = local_max(linear, window)[..., None]
+    return np.sqrt(np.asarray(sigma, np.float64) ** 2 + (relative * loc) ** 2).astype(np.float32)
+
+
+def local_max(linear, window: int) -> np.ndarray:
+    """(H, W) the photo's maximum over channels in a ``window`` x ``window`` neighbourhood
+    (edges replicated): the ``M`` of :func:`local_max_noise`."""
     from scipy.ndimage import maximum_filter
 
     lin = np.asarray(linear, np.float64)
-    loc = maximum_filter(lin.max(axis=-1), size=int(window), mode="nearest")[..., None]
-    return np.sqrt(np.asarray(sigma, np.float64) ** 2 + (relative * loc) ** 2).astype(np.float32)
+    return maximum_filter(lin.max(axis=-1), size=int(window), mode="nearest")
 
 
 class ClippedLightBound(NamedTuple):

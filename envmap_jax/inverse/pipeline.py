@@ -38,6 +38,7 @@ from .data import ProbeData, probe_data
 from .detect import detect_sphere
 from .model import Ball, ProbeView, SphereCircle, parse_ball
 from .multiview import fit_views
+from .noise_level import estimate_noise_level
 from .operator import apply_operator, probe_operator
 from .parametric import cube_size_for, describe, fit_parametric, render_parametric, select_parametric
 from .parametric import to_cube as parametric_cube
@@ -257,9 +258,16 @@ class FaceSearch(NamedTuple):
     floor_misfit: float | None = None  # chi^2 / N of ``start`` (a least-smoothed fit)
 
 
+def _least_smoothed(prob: Problem, config: FitConfig) -> CubeMap:
+    """The least-smoothed map of ``prob`` (the face search's fit at each level)."""
+    fit = fit_map(prob, prior_weight=10.0 * float(config.prior_range[0]), loss="l2", prior="smooth", positivity=False,
+                  solver=config.solver, raise_on_failure=False)
+    return fit.cube
+
+
 def _level(work, view, ball, config, margin, interpolation, size):
     smp = ball_samples(view, ball, spp=config.spp, margin=margin, face_size=size)
-    data = probe_data(work, smp, model_error=config.model_error, window=texel_window(view.circle.r, size))
+    data = probe_data(work, smp, model_error=config.provisional_model_error, window=texel_window(view.circle.r, size))
     return smp, data, make_problem(data, size, interpolation)
 
 
@@ -280,7 +288,7 @@ def choose_face(work: Photo, view: ProbeView, ball: Ball, config: FitConfig, mar
     sizes = sizes[-_FACE_LEVELS:]
     # One noise model for every level (the finest's window), so their misfits compare.
     smp_ref = ball_samples(view, ball.with_roughness(0.0), spp=config.spp, margin=margin)
-    ref = probe_data(work, smp_ref, model_error=config.model_error, window=texel_window(view.circle.r, sizes[-1]))
+    ref = probe_data(work, smp_ref, model_error=config.provisional_model_error, window=texel_window(view.circle.r, sizes[-1]))
     y, sig = np.asarray(ref.value, np.float64), np.asarray(ref.sigma, np.float64)
     active = ~np.asarray(ref.censored)
     n = int(active.sum())
@@ -477,7 +485,7 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
     if cfg.model == "sh":
         # The texel window of the noise model: the face of 8 pixels per texel.
         wface = choose_cube_size(int(pix.size), 8.0)
-        data = probe_data(loc.work, mirror, model_error=cfg.model_error, window=texel_window(loc.view.circle.r, wface))
+        data = probe_data(loc.work, mirror, model_error=cfg.provisional_model_error, window=texel_window(loc.view.circle.r, wface))
         pf, record = _fit_parametric_model(data, cfg, loss)
         size = cube_size_for(pf.env) if cfg.size == "auto" else int(cfg.size)
         face = FaceChoice(size, "cube export: texels finer than the sharpest SH band and light (cube_size_for)"
@@ -489,14 +497,22 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
         solve = SolveSummary(int(pf.steps), 1, bool(pf.converged))
         t_fit = time.perf_counter()
         std, method, interp, interp_rule, prior = None, "none: not computed for model='sh'", None, None, None
+        level = None
         samples = data.samples
     else:
         interp, interp_rule = choose_interpolation(lin0, cen0, cfg.interpolation)
         search = choose_face(loc.work, loc.view, ball, cfg, margin, interp, int(pix.size))
         face, data, samples = search.choice, search.data, search.samples
-        fit = fit_map(search.problem, prior_weight=cfg.prior_weight, solver=cfg.solver, loss=loss, prior=cfg.prior,
+        prob, start, floor_misfit, excess, level = search.problem, search.start, search.floor_misfit, None, None
+        window = texel_window(loc.view.circle.r, face.size)
+        if cfg.model_error == "auto":
+            if start is None:
+                start = _least_smoothed(prob, cfg)
+            level, data, prob = estimate_noise_level(loc.work, data, prob, start.faces, window)
+            floor_misfit, excess = None, level.dof
+        fit = fit_map(prob, prior_weight=cfg.prior_weight, solver=cfg.solver, loss=loss, prior=cfg.prior,
                       delta=cfg.delta, lam_range=tuple(cfg.prior_range), max_solves=cfg.max_solves,
-                      progress=cfg.progress, x0=search.start, floor_misfit=search.floor_misfit)
+                      progress=cfg.progress, x0=start, floor_misfit=floor_misfit, target_excess=excess)
         t_fit = time.perf_counter()
         cube = fit.cube
         std, method = (None, None)
@@ -510,7 +526,7 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
             else:
                 std, method = posterior_std(fit.problem, fit.cube, fit.prior_weight, loss=loss, delta=cfg.delta)
         cube, details["clipped_lights"] = _clipped_lights(cube, loc, ball, face.size, grey, found)
-        model_val = np.asarray(apply_operator(search.problem.op, fit.cube.faces))
+        model_val = np.asarray(apply_operator(prob.op, fit.cube.faces))
         pw = _prior_weight_choice(fit.prior_weight, fit.rule, fit.gcv, cfg, found)
         solve = SolveSummary(int(fit.steps), int(fit.solves), bool(fit.converged), tuple(fit.history))
         prior = cfg.prior
@@ -524,9 +540,13 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
     resid = np.full((loc.work.height * loc.work.width, 3), np.nan, np.float32)
     resid[np.asarray(samples.pixel)] = model_val - lin
     window = texel_window(loc.view.circle.r, face.size if cfg.model == "cube" else wface)
-    noise = {"median_sigma": float(np.median(sig)), "relative": float(np.median(sig) / max(float(np.median(lin)), 1e-12)),
-             "model_error": cfg.model_error,
-             "model_error_rule": f"relative to the local maximum over {window}x{window} pixels (3 texels)"}
+    noise = {"median_sigma": float(np.median(sig)), "relative": float(np.median(sig) / max(float(np.median(lin)), 1e-12))}
+    if level is not None:
+        noise.update(model_error=level.model_error, model_error_rule="estimated: " + level.rule, estimate=level.to_dict())
+    else:
+        noise.update(model_error=cfg.provisional_model_error,
+                     model_error_rule=("given" if cfg.model_error != "auto" else "fixed (the parametric model)")
+                     + f", relative to the local maximum over {window}x{window} pixels (3 texels)")
     report = FitReport(
         photos=tuple(ph.source for ph in loaded), merged_brackets=len(loaded) > 1, views=1, sphere=loc.sphere,
         camera=loc.camera, ball=_ball_record(ball, rough_source), map_model=cfg.model, face=face,
@@ -589,7 +609,7 @@ def _fit_several_views(loaded, ball, cfg: FitConfig, sphere, fov, rotations, exp
     interp, interp_rule = choose_interpolation(np.concatenate(rel), np.concatenate(cen), cfg.interpolation)
     mv = fit_views([lc.view for lc in locs], [lc.work for lc in locs], ball, rotations=rotations, exposures=exposures,
                    size=face.size, coarse_size=min(8, face.size), prior_weight=cfg.prior_weight, loss=loss,
-                   model_error=cfg.model_error, spp=cfg.spp, margin=margin, uncertainty=cfg.uncertainty,
+                   model_error=cfg.provisional_model_error, spp=cfg.spp, margin=margin, uncertainty=cfg.uncertainty,
                    interpolation=interp)
     t_fit = time.perf_counter()
     resid_imgs, parts = [], []
@@ -598,7 +618,7 @@ def _fit_several_views(loaded, ball, cfg: FitConfig, sphere, fov, rotations, exp
         vr = ProbeView(v.width, v.height, v.circle, v.fov_deg, None if v.rim is None else np.asarray(v.rim),
                        np.asarray(mv.rotations[i], np.float64))
         smp = ball_samples(vr, ball, spp=cfg.spp, margin=margin, face_size=face.size)
-        d = probe_data(lc.work, smp, model_error=cfg.model_error, window=texel_window(v.circle.r, face.size))
+        d = probe_data(lc.work, smp, model_error=cfg.provisional_model_error, window=texel_window(v.circle.r, face.size))
         m = np.asarray(apply_operator(probe_operator(smp, face.size, interp), mv.map.faces)) * mv.exposures[i]
         lin = np.asarray(d.value)
         img = np.full((lc.work.height * lc.work.width, 3), np.nan, np.float32)
@@ -621,7 +641,9 @@ def _fit_several_views(loaded, ball, cfg: FitConfig, sphere, fov, rotations, exp
         interpolation=interp, interpolation_rule=interp_rule + " (the joint map)",
         loss=loss + (" (auto)" if cfg.loss == "auto" else ""), prior="relative", prior_weight=pw,
         solve=SolveSummary(int(joint["iterations"]), int(joint["solves"]), bool(joint["converged"])),
-        residual=ResidualSummary.of(*(np.concatenate(a) for a in zip(*parts))), noise={"model_error": cfg.model_error},
+        residual=ResidualSummary.of(*(np.concatenate(a) for a in zip(*parts))), noise={"model_error": cfg.provisional_model_error,
+                                                                                 "model_error_rule": "fixed: several views do not estimate it"
+                                                                                 if cfg.model_error == "auto" else "given"},
         uncertainty="posterior std of the joint solve" if cfg.uncertainty else None, frame="view 0's camera frame",
         time_s={"solve": t_fit - t_start, "total": time.perf_counter() - t_start}, warnings=tuple(found),
         details=details)

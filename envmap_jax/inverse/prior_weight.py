@@ -167,7 +167,7 @@ def misfit_prior_weight(
     return lam, {"prior_weight": lams.tolist(), "chi2": chi2.tolist(), "target_chi2": target, "num_data": num}
 
 def discrepancy_search(run, x_init, lam_range, max_solves, *, target_factor: float = 1.0, known=None,
-                       start: float = 1e-2, floor_misfit: float | None = None):
+                       start: float = 1e-2, floor_misfit: float | None = None, excess: float | None = None):
     """Morozov's discrepancy principle: ``lam`` with ``chi^2(lam) = c N`` (``c`` =
     ``target_factor``: 1 for a noise model that describes the misfit, the estimated
     overdispersion otherwise).
@@ -184,21 +184,36 @@ def discrepancy_search(run, x_init, lam_range, max_solves, *, target_factor: flo
     near the floor, where the problem is worst conditioned. Either way a bracketed target
     is interpolated between the bracket's ends (kept within its inner 80 %); each solve is
     warm-started from the last; the search stops within 20 % of the target (or half the
-    gap between ``known``'s misfit and the target, when narrower), at a bound of
+    gap between ``known``'s misfit and the target, when narrower; with a floor: the
+    excess within a factor 1.5), at a bound of
     ``lam_range`` or after ``max_solves`` solves. ``start``: the first weight tried.
     ``known``: ``(lam, x, record)`` of a solve already made (the secant's first point;
     when its misfit already reaches the target, no solve is made).
+    ``excess``: with ``known`` a solve at the smallest weight, the target is
+    ``chi^2_known + excess`` (absolute; ``target_factor`` unused) and the floor is
+    ``chi^2_known`` itself (the secant's first point is then the first solve: the floor
+    has no excess to take a slope from).
     Returns ``(x, record)`` of the solve closest to the target.
     """
     lo, hi = math.log(lam_range[0]), math.log(lam_range[1])
     pts, best = [], None
     floor = None
 
+    absolute = None if excess is None or known is None else float(known[2]["chi2"]) + float(excess)
+
     def target_of(r):
+        if absolute is not None:
+            return math.log(max(absolute, 1e-30))
         return math.log(max(target_factor * r["num_data"], 1e-30))
 
     def miss(r):
-        return abs(math.log(max(r["chi2"], 1e-30)) - target_of(r)) if r["finite"] else math.inf
+        # Distance to the target in the search's ordinate: with a floor, the excess (a
+        # target just above the floor is then met as closely as one far above it).
+        if not r["finite"]:
+            return math.inf
+        if floor is None:
+            return abs(math.log(max(r["chi2"], 1e-30)) - target_of(r))
+        return abs(coord(r["chi2"]) - coord(math.exp(target_of(r))))
 
     # A later solve replaces the best one unless it is further from the target by more than
     # float32 rounding of chi^2: where chi^2 = N is out of reach, chi^2 is flat near the
@@ -214,7 +229,8 @@ def discrepancy_search(run, x_init, lam_range, max_solves, *, target_factor: flo
     tol = math.log(1.2)
     if known is not None:
         lam_k, x_k, rec_k = known
-        pts.append((math.log(lam_k), rec_k["chi2"]))
+        if absolute is None:
+            pts.append((math.log(lam_k), rec_k["chi2"]))
         best = (x_k, rec_k)
         gap = target_of(rec_k) - math.log(max(rec_k["chi2"], 1e-30))
         if rec_k["finite"] and gap <= 0:
@@ -225,13 +241,17 @@ def discrepancy_search(run, x_init, lam_range, max_solves, *, target_factor: flo
     log_lam = min(max(math.log(start), lo), hi)
     x_cur, rec = run(math.exp(log_lam), x_init if best is None else best[0])
     pts.append((log_lam, rec["chi2"]))
+    target_chi2 = math.exp(target_of(rec))
+    if absolute is not None:
+        floor = float(known[2]["chi2"])
+    elif floor_misfit is not None and math.isfinite(floor_misfit) and floor_misfit * rec["num_data"] < 0.95 * target_chi2:
+        floor = float(floor_misfit) * rec["num_data"]
     if best is None or miss(rec) <= miss(best[1]) + tie:
         best = (x_cur, rec)
-    target_chi2 = math.exp(target_of(rec))
-    if floor_misfit is not None and math.isfinite(floor_misfit) and floor_misfit * rec["num_data"] < 0.95 * target_chi2:
-        floor = float(floor_misfit) * rec["num_data"]
+    if floor is not None:
+        tol = math.log(1.5)  # the excess within a factor 1.5: lam within about 1.5-3x
     for _ in range(max_solves - 1):
-        if not rec["finite"] or abs(math.log(max(rec["chi2"], 1e-30)) - target_of(rec)) < tol:
+        if not rec["finite"] or miss(rec) < tol:
             break
         target = coord(target_chi2)
         cur = [(l, coord(c)) for l, c in pts]
@@ -249,7 +269,9 @@ def discrepancy_search(run, x_init, lam_range, max_solves, *, target_factor: flo
                 slope = (c1 - c0) / (l1 - l0) if l1 != l0 else 0.75
                 slope = min(max(slope, 0.2), 3.0)
             else:
-                slope = 0.75
+                # From one point: the excess grows like lam^s, s about 0.75 (1 far above the
+                # floor, where a target set by the texel count lies).
+                slope = 1.0 if absolute is not None else 0.75
             new = cur[-1][0] - err / slope
         elif len(cur) == 1:
             new = log_lam - 1.5 * err

@@ -215,6 +215,13 @@ def make_problem(data: ProbeData, size: int, interpolation: str = "bilinear") ->
     return Problem(op, data.value, data.sigma, data.censored, h_data, scale)
 
 
+def with_sigma(prob: Problem, sigma: Float[Array, "P 3"], reflectance: Float[Array, "P K 3"]) -> Problem:
+    """``prob`` with the rows' noise replaced (the operator kept; the solver's diagonal and
+    the map scale recomputed; a relative prior's edge weights kept)."""
+    h_data, scale = _problem_arrays(prob.op, prob.value, sigma, prob.censored, reflectance)
+    return prob._replace(sigma=sigma, h_data=h_data, map_scale=scale)
+
+
 @jax.jit
 def _problem_arrays(op: ProbeOperator, value, sigma, censored, reflectance):
     return diag_majoriser(op, sigma), map_scale(value, censored, jnp.mean(reflectance, axis=1))

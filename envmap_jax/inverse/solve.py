@@ -128,6 +128,7 @@ def fit_map(
     progress: bool = False,
     raise_on_failure: bool = True,
     floor_misfit: float | None = None,
+    target_excess: float | None = None,
 ) -> MapFit:
     """Fit cube texels of face ``size`` to ``data`` (module doc for the objective).
 
@@ -155,6 +156,10 @@ def fit_map(
     and steps on the excess misfit (:func:`~.prior_weight.discrepancy_search`), and
     ``"auto"`` with ``floor_misfit > 1.5`` solves once at the smallest weight instead of
     searching down to it (then checks that ``chi^2 = N`` is indeed out of reach there).
+    ``target_excess``: for ``"auto"`` and ``"discrepancy"`` on a noise estimated from the
+    data (:mod:`.noise_level`: ``dof``), the target is ``chi^2(lam) = chi^2_0 +
+    target_excess`` instead of ``N``, ``chi^2_0`` the misfit of a solve at the smallest
+    weight (made first; the search's known floor).
     """
     prob = data if isinstance(data, Problem) else make_problem(data, size)
     size = prob.size
@@ -217,22 +222,33 @@ def fit_map(
             x_fit, rec = run(lam_sel, x_fit)
         elif prior_weight in ("discrepancy", "auto"):
             known = None
-            if prior_weight == "auto" and floor_misfit is not None and floor_misfit > 1.5:
+            tf = 1.0
+            if target_excess is not None:
+                # The floor solved exactly under this noise: the target sits target_excess above it.
+                x_lo, rec_lo = run(lam_range[0], x_init)
+                known = (lam_range[0], x_lo, rec_lo)
+                num = max(rec_lo["num_data"], 1)
+                floor_misfit = rec_lo["chi2"] / num
+                tf = (rec_lo["chi2"] + float(target_excess)) / num  # for the rule's text
+            elif prior_weight == "auto" and floor_misfit is not None and floor_misfit > 1.5:
                 # The least-smoothed fit already misfits: the search would end at the
                 # smallest weight. Solve there once; search only if chi2 = N is within reach.
                 x_lo, rec_lo = run(lam_range[0], x_init)
                 known = (lam_range[0], x_lo, rec_lo)
-            if known is not None and rec_lo["finite"] and rec_lo["chi2"] > 1.5 * max(rec_lo["num_data"], 1):
+            if (target_excess is None and known is not None and rec_lo["finite"]
+                    and rec_lo["chi2"] > 1.5 * max(rec_lo["num_data"], 1)):
                 x_fit, rec = x_lo, rec_lo
             elif floor_misfit is not None:
                 x_fit, rec = discrepancy_search(run, x_init if known is None else known[1], lam_range,
                                                 max_solves - (known is not None), known=known, start=1.0,
-                                                floor_misfit=floor_misfit)
+                                                floor_misfit=floor_misfit, excess=target_excess)
             else:
                 x_fit, rec = discrepancy_search(run, x_init, lam_range, max_solves)
-            rule = "discrepancy principle chi2 = N"
-            if (prior_weight == "auto" and rec["finite"] and rec["prior_weight"] <= lam_range[0] * 1.001
-                    and rec["chi2"] > 1.5 * max(rec["num_data"], 1)):
+            rule = ("discrepancy principle chi2 = N" if target_excess is None else
+                    f"discrepancy principle on the estimated noise: chi2 = chi2_0 + dof = {tf:.3g} N "
+                    f"(chi2_0 / N = {floor_misfit:.3g} at the smallest weight, dof = {float(target_excess):.0f})")
+            if (prior_weight == "auto" and target_excess is None and rec["finite"]
+                    and rec["prior_weight"] <= lam_range[0] * 1.001 and rec["chi2"] > 1.5 * max(rec["num_data"], 1)):
                 # The model cannot reach the noise level at any weight: the smallest weight
                 # trusts the data most (the pipeline reports it as a warning). Smoothing to
                 # a noise rescaled by the misfit ("model_error") blurs the sharpest sources,
