@@ -9,12 +9,18 @@ For each Poly Haven map (area-averaged to a small lat-long first):
                     on every metric in the session-2 run; --kinds adds it);
        chrome-ldr   the chrome photo exposed (median ball pixel -> 0.18), clipped at 1,
                     8-bit sRGB; the ball found automatically (detect_sphere), clipped
-                    pixels censored (lower bounds).
-  2. envmap_jax.fit_probe with its defaults (face size by its own rule; prior weight by
-     the discrepancy principle, or the smallest weight where chi^2 = N cannot be reached;
-     l2 loss for one view; the area texel model where the photo holds a bright source). Mitsuba's photos are noise free, so the noise is fit_probe's model error:
-     2 % of the local maximum over ~3 texels (envmap_jax.inverse.photo.local_max_noise;
-     see its doc for why not 2 % of the pixel itself).
+                    pixels censored (lower bounds);
+       chrome-offaxis, chrome-offaxis-auto
+                    the chrome ball 15 deg off the optical axis (camera at the origin
+                    looking down -Z, vertical fov 50 deg, outline about 0.45 of the
+                    half-height): its outline is an ellipse. Given: the least-squares
+                    circle through the exact outline (what a user measures); auto: detected.
+  2. envmap_jax.fit_probe with its defaults (face size by GCV coarse to fine; the model
+     error estimated from the least-smoothed fit, envmap_jax.inverse.noise_level; the
+     prior weight by the discrepancy principle on it; l2 loss for one view; the area texel
+     model where the photo holds a bright source). Mitsuba's photos are noise free, so
+     the noise is the model error, k times the local maximum over ~3 texels
+     (envmap_jax.inverse.photo.local_max_noise). --model-error 0.02 fixes k (the old default).
   3. The recovered map against the truth over the texels the posterior std calls
      observed (PSNR after a log-space exposure scale, log-RMSE, power ratio), and the
      three-sphere protocol: diffuse (albedo 0.8), GGX perceptual roughness 0.3
@@ -59,7 +65,10 @@ def load_truth(name: str, height: int) -> np.ndarray:
     return np.asarray(to_latlong(read_envmap(DATA / f"{name}_1k.hdr"), height).image, np.float64)
 
 
-def run_case(truth, kind: str, photo_size: int, render_size: int, spp: int, loss: str, rel: float = 0.02):
+OFF_AXIS = {"fov": 50.0, "fill": 0.45, "offset_deg": 15.0}
+
+
+def run_case(truth, kind: str, photo_size: int, render_size: int, spp: int, loss: str, rel="auto"):
     """Render, fit and evaluate one photo; returns (row dict, images for the figure)."""
 
     from envmap_jax.errors import SphereNotFoundError
@@ -68,8 +77,14 @@ def run_case(truth, kind: str, photo_size: int, render_size: int, spp: int, loss
     from envmap_jax.render.camera import look_at
 
     ball = "mirror" if kind.startswith("mirror") else "chrome"
+    off = "offaxis" in kind
+    fov = OFF_AXIS["fov"] if off else FOV
     t0 = time.perf_counter()
-    hdr, circle = E.mitsuba_probe_photo(truth, ball, photo_size, FOV, FILL, spp)
+    if off:
+        hdr, circle = E.mitsuba_probe_photo(truth, ball, photo_size, fov, OFF_AXIS["fill"], spp,
+                                            offset_deg=OFF_AXIS["offset_deg"])
+    else:
+        hdr, circle = E.mitsuba_probe_photo(truth, ball, photo_size, FOV, FILL, spp)
     t_render = time.perf_counter() - t0
     face = choose_cube_size(int(math.pi * circle[2] ** 2))
     row = {"kind": kind, "photo_size": photo_size, "true_circle": list(circle), "mitsuba_render_s": t_render}
@@ -85,11 +100,11 @@ def run_case(truth, kind: str, photo_size: int, render_size: int, spp: int, loss
         shown = code
     else:
         photo = photo_from_array(hdr.astype(np.float32), hdr=True, source=f"{kind}.exr")
-        sphere = circle
+        sphere = "auto" if kind.endswith("auto") else circle
         shown = None
     t1 = time.perf_counter()
     try:
-        fit = fit_probe(photo, size=face if FIXED_FACE else "auto", sphere=sphere, fov=FOV, ball=ball, model_error=rel,
+        fit = fit_probe(photo, size=face if FIXED_FACE else "auto", sphere=sphere, fov=fov, ball=ball, model_error=rel,
                         loss=loss)
     except SphereNotFoundError as exc:
         row["error"] = f"SphereNotFoundError: {exc}"
@@ -104,10 +119,13 @@ def run_case(truth, kind: str, photo_size: int, render_size: int, spp: int, loss
         "clipped_fraction_ball": rep["model"]["clipped_fraction"], "sphere": rep["sphere"],
         "fit_time_breakdown_s": rep["time_s"],
     })
+    row["model_error"] = rep.noise.get("model_error")
+    row["model_error_rule"] = rep.noise.get("model_error_rule")
     if sphere == "auto":
         c = rep["sphere"]
         row["detection_error_px"] = {"centre": float(math.hypot(c["cx"] - circle[0], c["cy"] - circle[1])),
                                      "radius": float(c["r"] - circle[2])}
+    # The spheres are rendered from an on-axis viewpoint: every map here is in the world frame.
     d = E.probe_camera_distance(FOV, FILL)
     camera = look_at((0.0, 0.0, d), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), FOV)
     t2 = time.perf_counter()
@@ -169,7 +187,9 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="256^2 photos of 256x128 maps (else 512^2 of 512x256)")
     ap.add_argument("--out", default=str(ROOT / "notebooks" / "results"))
     ap.add_argument("--maps", default=",".join(MAPS))
-    ap.add_argument("--kinds", default="chrome-hdr,chrome-ldr", help="of chrome-hdr, mirror-hdr, chrome-ldr")
+    ap.add_argument("--kinds", default="chrome-hdr,chrome-ldr,chrome-offaxis,chrome-offaxis-auto",
+                    help="of chrome-hdr, mirror-hdr, chrome-ldr, chrome-offaxis, chrome-offaxis-auto")
+    ap.add_argument("--model-error", default="auto", help="fit_probe's model_error: auto (estimated) or a number")
     ap.add_argument("--fixed-face", action="store_true", help="face by the old rule (8 ball pixels per texel)")
     ap.add_argument("--loss", default="auto", help="fit_probe loss (auto = l2 for one view; huber treats a sun as an outlier)")
     args = ap.parse_args(argv)
@@ -191,7 +211,8 @@ def main(argv=None):
     for name in args.maps.split(","):
         truth = load_truth(name, map_height)
         for kind in args.kinds.split(","):
-            row, im = run_case(truth, kind, photo_size, render_size, spp, args.loss)
+            me = args.model_error if args.model_error == "auto" else float(args.model_error)
+            row, im = run_case(truth, kind, photo_size, render_size, spp, args.loss, me)
             row["map"] = name
             row["map_size"] = [map_height, 2 * map_height]
             if im is not None:
@@ -199,8 +220,10 @@ def main(argv=None):
             results.append((name, row, im))
             table.append(row)
             _print_row(row)
-    summary = {"variant": variant, "fov_deg": FOV, "fill": FILL, "quick": args.quick, "loss": args.loss,
-               "targets": {"diffuse_angular_deg": 1.0, "si_rmse": 0.05}, "rows": table}
+    summary = {"variant": variant, "fov_deg": FOV, "fill": FILL, "off_axis": OFF_AXIS, "quick": args.quick,
+               "loss": args.loss, "model_error": args.model_error,
+               "targets": {"diffuse_angular_deg": 1.0, "si_rmse": 0.05, "radiance_median_rel": 0.05, "fit_s": 15.0},
+               "rows": table}
     with open(os.path.join(args.out, "bench_fit_mitsuba.json"), "w") as fh:
         json.dump(summary, fh, indent=1, default=float)
     figure(os.path.join(args.out, "bench_fit_mitsuba.png"), results)
@@ -210,16 +233,17 @@ def main(argv=None):
 
 def _print_row(row):
     if "error" in row:
-        print(f"{row['map']:20s} {row['kind']:11s} FAILED: {row['error']}")
+        print(f"{row['map']:20s} {row['kind']:19s} FAILED: {row['error']}")
         return
     sp, orc = row["spheres"], row.get("spheres_oracle", {})
     mats = list(sp)
-    head = f"{'map':20s} {'kind':11s} {'face':>4s} {'lam':>8s} {'fit s':>6s} {'obs':>5s} {'PSNR':>6s} {'logRMSE':>7s} {'power':>6s} " + \
+    head = f"{'map':20s} {'kind':19s} {'face':>4s} {'lam':>8s} {'k':>7s} {'fit s':>6s} {'obs':>5s} {'med rel':>7s} {'PSNR':>6s} {'logRMSE':>7s} {'power':>6s} " + \
         " ".join(f"{'si:' + m[:9]:>12s}" for m in mats) + f" {'diff ang':>8s}"
     print(head)
     power = float(np.mean(row["power_ratio"]))
-    line = (f"{row['map']:20s} {row['kind']:11s} {row['face_size']:4d} {row['prior_weight']:8.1e} {row['fit_s']:6.1f} "
-            f"{row['observed_fraction']:5.2f} {row['psnr_db']:6.1f} {row['log_rmse']:7.3f} {power:6.3f} "
+    line = (f"{row['map']:20s} {row['kind']:19s} {row['face_size']:4d} {row['prior_weight']:8.1e} {row['model_error']:7.4f} "
+            f"{row['fit_s']:6.1f} {row['observed_fraction']:5.2f} {row['radiance_median_rel']:7.4f} {row['psnr_db']:6.1f} "
+            f"{row['log_rmse']:7.3f} {power:6.3f} "
             + " ".join(f"{sp[m]['si_rmse']:12.4f}" for m in mats) + f" {sp['diffuse']['angular_deg']:8.3f}")
     print(line)
     if orc:

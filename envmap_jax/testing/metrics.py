@@ -145,7 +145,7 @@ def evaluate_fit(fit, true_latlong, camera, width: int = 64, spp: int = 4, mater
 
     Map: the truth rasterised area-correctly onto the fit's cube (``to_cube``); over the
     observed texels (:func:`observed_texels`): PSNR after a log-space exposure scale,
-    log-RMSE, and the ratio of total power (``sum L dOmega`` over the whole sphere).
+    log-RMSE, the median relative radiance error (no exposure scale), and the ratio of total power (``sum L dOmega`` over the whole sphere).
     Spheres: :func:`three_sphere_renders` under the true lat-long map and the fitted cube
     (and, with ``oracle``, under the truth rasterised to the same cube: the error the
     face size alone costs), compared over the sphere's interior pixels.
@@ -165,6 +165,9 @@ def evaluate_fit(fit, true_latlong, camera, width: int = 64, spp: int = 4, mater
         "psnr_db": aligned_psnr(est, truth, m3),
         "log_rmse": aligned_log_rmse(est, truth, m3),
         "power_ratio": [float(v) for v in (est * sa).sum((0, 1, 2)) / (truth * sa).sum((0, 1, 2))],
+        # The radiance error over what the photo shows, at the face the fit chose.
+        "radiance_median_rel": float(np.median((np.abs(est - truth) / np.maximum(truth, 1e-6))[np.broadcast_to(m3, est.shape)]))
+        if obs.any() else float("nan"),
     }
     mask = sphere_pixel_mask(camera, width, width)
     ref = three_sphere_renders(true_env, camera, width, width, spp, materials)

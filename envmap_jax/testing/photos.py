@@ -90,8 +90,44 @@ def mitsuba_envmap_image(image: np.ndarray) -> np.ndarray:
     return latlong_for_mitsuba(image)
 
 
+def sphere_outline(centre, fov_deg: float, width: int, height: int, n: int = 256) -> np.ndarray:
+    """(n, 2) pixel positions (origin top-left) of the exact outline of a unit sphere at the
+    camera-frame ``centre`` seen by a pinhole camera at the origin looking along -Z (+Y up,
+    vertical field of view ``fov_deg``, principal point at the image centre): the rays of
+    the tangent cone, axis ``c / |c|`` and half-angle ``asin(1 / |c|)``, projected."""
+    c = np.asarray(centre, np.float64)
+    d = c / np.linalg.norm(c)
+    alpha = math.asin(1.0 / np.linalg.norm(c))
+    e1 = np.cross(d, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(d, e1)
+    phi = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)[:, None]
+    rays = math.cos(alpha) * d + math.sin(alpha) * (np.cos(phi) * e1 + np.sin(phi) * e2)
+    f = 0.5 * height / math.tan(math.radians(0.5 * fov_deg))
+    return np.stack([0.5 * width + f * rays[:, 0] / -rays[:, 2], 0.5 * height - f * rays[:, 1] / -rays[:, 2]], -1)
+
+
+def outline_circle(points) -> tuple[float, float, float]:
+    """The least-squares circle ``(cx, cy, r)`` through (n, 2) outline points (Kasa: linear
+    in ``(cx, cy, r^2 - cx^2 - cy^2)``): what a user measuring a circle on the photo gives."""
+    p = np.asarray(points, np.float64)
+    a = np.column_stack([2.0 * p[:, 0], 2.0 * p[:, 1], np.ones(len(p))])
+    (cx, cy, c), *_ = np.linalg.lstsq(a, np.sum(p * p, axis=1), rcond=None)
+    return float(cx), float(cy), float(math.sqrt(c + cx * cx + cy * cy))
+
+
+def off_axis_centre(fov_deg: float, fill: float, offset_deg: float) -> np.ndarray:
+    """Camera-frame centre of a unit ball whose outline has about the angular size of
+    :func:`probe_camera_distance`'s (``fill``), its centre ``offset_deg`` off the optical
+    axis (-Z) toward the image's upper right (+X, +Y equally)."""
+    dist = probe_camera_distance(fov_deg, fill)
+    t = math.radians(offset_deg)
+    return dist * np.array([math.sin(t) / math.sqrt(2.0), math.sin(t) / math.sqrt(2.0), -math.cos(t)])
+
+
 def mitsuba_probe_photo(env_image, ball: str = "chrome", size: int = 256, fov_deg: float = 20.0, fill: float = 0.85,
-                        spp: int = 64, seed: int = 0, roughness: float = 0.0) -> tuple[np.ndarray, tuple[float, float, float]]:
+                        spp: int = 64, seed: int = 0, roughness: float = 0.0,
+                        offset_deg: float = 0.0) -> tuple[np.ndarray, tuple[float, float, float]]:
     """A ``size`` x ``size`` HDR photo (linear, float64) of a unit ball under the lat-long
     ``env_image`` (H, W, 3), rendered by Mitsuba 3's path tracer (perspective camera on
     +Z looking at the ball, vertical fov ``fov_deg``, box filter, ``spp`` samples), and
@@ -102,6 +138,10 @@ def mitsuba_probe_photo(env_image, ball: str = "chrome", size: int = 256, fov_de
     ``roughness`` > 0: a glossy ball, Mitsuba's ``roughconductor`` (same ``material``,
     ``distribution = "ggx"``, ``alpha = roughness**2``: our perceptual roughness);
     ``0`` renders the smooth ``conductor`` exactly as before.
+    ``offset_deg`` > 0: the ball off the optical axis (:func:`off_axis_centre`; the camera
+    at the origin looking along -Z, so the camera frame is still the world frame); its
+    outline is then an ellipse, and the circle returned is the least-squares circle
+    through it (:func:`outline_circle` of :func:`sphere_outline`).
     """
     variant = mitsuba_variant()
     import mitsuba as mi
@@ -118,20 +158,28 @@ def mitsuba_probe_photo(env_image, ball: str = "chrome", size: int = 256, fov_de
                 "alpha": roughness * roughness, "sample_visible": True}
     dist = probe_camera_distance(fov_deg, fill)
     mi.set_variant(variant)
+    if offset_deg:
+        centre = off_axis_centre(fov_deg, fill, offset_deg)
+        eye, target = [0.0, 0.0, 0.0], [0.0, 0.0, -1.0]
+    else:
+        centre = np.zeros(3)
+        eye, target = [0.0, 0.0, dist], [0.0, 0.0, 0.0]
     scene = mi.load_dict({
         "type": "scene",
         "integrator": {"type": "path", "max_depth": 2},
         "sensor": {
             "type": "perspective", "fov": float(fov_deg), "fov_axis": "y",
-            "to_world": mi.ScalarTransform4f().look_at(origin=[0.0, 0.0, dist], target=[0.0, 0.0, 0.0], up=[0.0, 1.0, 0.0]),
+            "to_world": mi.ScalarTransform4f().look_at(origin=eye, target=target, up=[0.0, 1.0, 0.0]),
             "film": {"type": "hdrfilm", "width": size, "height": size, "rfilter": {"type": "box"}, "pixel_format": "rgb"},
             "sampler": {"type": "multijitter", "sample_count": spp},
         },
-        "ball": {"type": "sphere", "center": [0.0, 0.0, 0.0], "radius": 1.0,
+        "ball": {"type": "sphere", "center": [float(v) for v in centre], "radius": 1.0,
                  "bsdf": bsdf},
         "env": {"type": "envmap", "bitmap": mi.Bitmap(mitsuba_envmap_image(np.asarray(env_image, np.float32)))},
     })
     img = np.array(mi.render(scene, spp=spp, seed=seed), np.float64)
+    if offset_deg:
+        return img, outline_circle(sphere_outline(centre, fov_deg, size, size))
     return img, probe_circle(size, size, fov_deg, dist)
 
 
