@@ -128,6 +128,9 @@ def run_fit(files, workdir: Path, timeout: int):
         report = json.loads(rep.read_text())
         res["chi2_per_datum"] = find_key(report, "chi2_per_datum")
         res["prior_weight"] = find_key(report, "prior_weight")
+        noise = report.get("noise_estimate") or {}
+        res["model_error"] = noise.get("model_error")
+        res["model_error_rule"] = noise.get("model_error_rule")
     if out.exists():
         try:
             res["light_power"] = brightest_light_power(out)
@@ -182,9 +185,17 @@ def fmt(v, spec=".3g"):
     return "-" if v is None else (format(v, spec) if isinstance(v, (int, float)) else str(v))
 
 
+def _weight(pw) -> str:
+    """The prior weight's value, with the bound it sits at (a warning in the report)."""
+    if not isinstance(pw, dict) or pw.get("value") is None:
+        return "-"
+    tag = " (floor)" if pw.get("at_floor") else " (ceiling)" if pw.get("at_ceiling") else ""
+    return f"{pw['value']:.3g}{tag}"
+
+
 def table(rows) -> str:
     head = ("| photo | size | outline err % | conf | JPEG q | sigma (code) | clipped bound | exposures | "
-            "fit exit | chi2/N | light power | time s | peak MiB |")
+            "fit exit | chi2/N | model error k | prior weight | light power | time s | peak MiB |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         d, f, b = r.get("detect", {}), r.get("fit", {}), r.get("brackets")
@@ -195,7 +206,8 @@ def table(rows) -> str:
             fmt(r["noise"]["jpeg_quality"]), fmt(r["noise"]["sigma_median"], ".4f"),
             "-" if not cl else f">= {cl['luminance_power_lower_bound']:.3g}",
             "-" if not b else f"{b['source']} " + ",".join(f"{t:.3g}" for t in b["exposure_times"]),
-            fmt(f.get("exit")), fmt(f.get("chi2_per_datum"), ".3g"), fmt(f.get("light_power"), ".3g"),
+            fmt(f.get("exit")), fmt(f.get("chi2_per_datum"), ".3g"), fmt(f.get("model_error"), ".3g"),
+            _weight(f.get("prior_weight")), fmt(f.get("light_power"), ".3g"),
             fmt(f.get("time_s"), ".1f"), fmt(f.get("peak_rss_mib"), ".0f")]) + " |")
     return "\n".join(lines)
 

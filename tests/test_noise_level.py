@@ -4,15 +4,15 @@ on photos whose noise is drawn from the model with known parameters. The photos 
 operator's own renders of a map (no representation error), so the only misfit is the
 noise drawn, and the truth is known exactly."""
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from envmap_jax import inverse as F
 from envmap_jax.inverse import ProbeView, SphereCircle, ball_samples, parse_ball
-from envmap_jax.inverse.noise_level import determined_dof, estimate_noise_level
+from envmap_jax.inverse.noise_level import bright_rows, determined_dof, estimate_noise_level
 from envmap_jax.inverse.photo import Photo, local_max
 from envmap_jax.inverse.resolution import texel_window
+from envmap_jax.maps.cubemap import CubeMap
 from envmap_jax.maps.procedural import default_sky, procedural_sky
 
 FACE, WIDTH, R = 8, 96, 44.0
@@ -107,3 +107,48 @@ def test_determined_dof_counts_seen_texels(scene):
     fine = F.make_problem(data, 64)
     n = 3 * smp.num_pixels
     assert determined_dof(fine) <= 0.99 * n
+
+
+def test_bright_rows_keep_their_own_discrepancy(scene):
+    """A sun finer than a texel (4 pixels at 1000x the sky): the discrepancy on every row
+    alone lets the prior dim its few pixels; with them guarded, their misfit rises by at
+    most about one per entry over the least-smoothed fit (the search stops within a factor
+    1.5 of its target), and the sun's texel stays brighter."""
+    view, smp, _ = scene
+    faces = np.asarray(procedural_sky(FACE, sky=default_sky(sun_radiance=0.0)).faces, np.float64)
+    data0 = F.probe_data(_photo(np.ones((WIDTH, WIDTH, 3)), 1e-3), smp)
+    prob0 = F.make_problem(data0, FACE)
+    img = np.zeros((WIDTH * WIDTH, 3))
+    img[np.asarray(smp.pixel)] = np.asarray(F.apply_operator(prob0.op, faces.astype(np.float32)), np.float64)
+    clean = img.reshape(WIDTH, WIDTH, 3)
+    rng = np.random.default_rng(1)
+    window = texel_window(R, FACE)
+    # A sun finer than a texel: 2 x 2 pixels near the ball's centre, 1000x the sky.
+    clean[40:42, 50:52] *= 1000.0
+    noisy = clean + rng.standard_normal(clean.shape) * 0.02 * local_max(clean, window)[..., None]
+    photo = _photo(noisy, 1e-3)
+    data = F.probe_data(photo, smp, model_error=0.02, window=window)
+    prob = F.make_problem(data, FACE)
+    x0 = F.fit_map(prob, prior_weight=1e-5, loss="l2", prior="smooth", positivity=False).cube.faces
+    level, data, prob = estimate_noise_level(photo, data, prob, x0, window)
+    guard = bright_rows(data)
+    assert 0 < guard.sum() < 0.05 * guard.size
+    start = CubeMap(x0)
+    value, sigma = np.asarray(data.value, np.float64), np.asarray(data.sigma, np.float64)
+
+    def guarded_misfit(cube):
+        r = (np.asarray(F.apply_operator(prob.op, cube.faces), np.float64) - value) / sigma
+        return float(np.sum(r[guard] ** 2))
+
+    # The floor the search starts from: the smallest weight, from the same start.
+    floor = guarded_misfit(F.fit_map(prob, prior_weight=1e-6, x0=start, positivity=False).cube)
+    runs = {}
+    for name, g in (("all rows", None), ("guarded", guard)):
+        fit = F.fit_map(prob, x0=start, target_excess=level.dof, guard=g, positivity=False)
+        runs[name] = (fit.prior_weight, guarded_misfit(fit.cube) - floor, float(np.max(np.asarray(fit.cube.faces))))
+    print(runs, int(guard.sum()))
+    n = int(guard.sum())
+    assert runs["guarded"][1] <= 1.5 * n
+    assert runs["all rows"][1] > 3.0 * n  # the guard binds: without it the sun's rows pay for the rest
+    assert runs["guarded"][0] < runs["all rows"][0]
+    assert runs["guarded"][2] > 1.2 * runs["all rows"][2]  # the sun's texel: less smeared

@@ -32,6 +32,9 @@ The prior weight is then chosen by the discrepancy principle on that noise, with
 unmodelled residual held as it is: ``chi^2(lam) = chi^2_0 + dof`` (where the model holds,
 ``E chi^2_0 = N - dof`` and this is Morozov's ``chi^2 = N``). Spreading a sun's residual
 over the noise instead (a mean-matched scale) would smooth every other source in the map.
+A sum over every row still lets the prior dim a sun's few pixels for the many others'
+sake, so the brightest entries (:func:`bright_rows`) keep a discrepancy of their own:
+their misfit may rise by at most one per entry over the least-smoothed fit's.
 """
 
 from __future__ import annotations
@@ -80,6 +83,22 @@ class NoiseLevel(NamedTuple):
         return {"model_error": self.model_error, "photo_scale": self.photo_scale, "dof": self.dof,
                 "num_data": self.num_data, "floor_misfit": self.floor_misfit, "target_misfit": self.target_misfit,
                 "window": self.window, "face": self.face, "rule": self.rule}
+
+
+# A source this many times the median pixel dominates the light (as choose_interpolation's test).
+BRIGHT = 100.0
+
+
+def bright_rows(data: ProbeData) -> np.ndarray:
+    """(P, 3) bool: the unclipped entries above ``BRIGHT`` times the median unclipped value
+    (a sun, a lamp). The prior weight's discrepancy sums over every row, so a few such
+    pixels could be dimmed for the many others' sake; :func:`~.solve.fit_map` guards them
+    (their misfit may rise by at most one per entry over the least-smoothed fit)."""
+    y = np.asarray(data.value, np.float64)
+    cen = np.asarray(data.censored)
+    if not (~cen).any():
+        return np.zeros(y.shape, bool)
+    return (~cen) & (y > BRIGHT * max(float(np.median(y[~cen])), 1e-30))
 
 
 def determined_dof(problem: Problem) -> float:

@@ -38,7 +38,7 @@ from .data import ProbeData, probe_data
 from .detect import detect_sphere
 from .model import Ball, ProbeView, SphereCircle, parse_ball
 from .multiview import fit_views
-from .noise_level import estimate_noise_level
+from .noise_level import bright_rows, estimate_noise_level
 from .operator import apply_operator, probe_operator
 from .parametric import cube_size_for, describe, fit_parametric, render_parametric, select_parametric
 from .parametric import to_cube as parametric_cube
@@ -512,7 +512,8 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
             floor_misfit, excess = None, level.dof
         fit = fit_map(prob, prior_weight=cfg.prior_weight, solver=cfg.solver, loss=loss, prior=cfg.prior,
                       delta=cfg.delta, lam_range=tuple(cfg.prior_range), max_solves=cfg.max_solves,
-                      progress=cfg.progress, x0=start, floor_misfit=floor_misfit, target_excess=excess)
+                      progress=cfg.progress, x0=start, floor_misfit=floor_misfit, target_excess=excess,
+                      guard=None if level is None else bright_rows(data))
         t_fit = time.perf_counter()
         cube = fit.cube
         std, method = (None, None)

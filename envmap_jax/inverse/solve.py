@@ -27,6 +27,7 @@ from ..errors import ConvergenceError
 from ..maps.cubemap import CubeMap
 from .config import DEFAULTS, Loss, Prior, PriorRule, Solver
 from .data import ProbeData
+from .operator import apply_operator
 from .prior_weight import discrepancy_search, gcv_prior_weight, misfit_prior_weight
 from .problem import (
     Problem,
@@ -88,6 +89,24 @@ def _solve_jit(z0, args: SolveArgs, cfg: SolveConfig):
     return sol.value, _stats(sol.value, args, cfg, sol.stats["num_steps"], ok)
 
 
+def _guarded(run, known, excess: float, n_guard: int):
+    """``run`` and ``known`` with ``chi2`` replaced by the guarded search's ordinate
+    (:func:`fit_map`'s ``guard``); the true misfit kept as ``chi2_all``."""
+    base, base_g = known[2]["chi2"], known[2]["chi2_guard"]
+
+    def combined(rec):
+        d_all = (rec["chi2"] - base) / excess
+        d_guard = (rec["chi2_guard"] - base_g) / max(n_guard, 1)
+        return {**rec, "chi2": base + excess * max(d_all, d_guard), "chi2_all": rec["chi2"],
+                "binding": "the brightest rows" if d_guard > d_all else "all rows"}
+
+    def guarded_run(lam, x_start):
+        x, rec = run(lam, x_start)
+        return x, combined(rec)
+
+    return guarded_run, (known[0], known[1], combined(known[2]))
+
+
 _z_from_x = jax.jit(z_from_x, static_argnums=2)
 _map_from_z = jax.jit(map_from_z, static_argnums=2)
 
@@ -129,6 +148,7 @@ def fit_map(
     raise_on_failure: bool = True,
     floor_misfit: float | None = None,
     target_excess: float | None = None,
+    guard: np.ndarray | None = None,
 ) -> MapFit:
     """Fit cube texels of face ``size`` to ``data`` (module doc for the objective).
 
@@ -159,7 +179,12 @@ def fit_map(
     ``target_excess``: for ``"auto"`` and ``"discrepancy"`` on a noise estimated from the
     data (:mod:`.noise_level`: ``dof``), the target is ``chi^2(lam) = chi^2_0 +
     target_excess`` instead of ``N``, ``chi^2_0`` the misfit of a solve at the smallest
-    weight (made first; the search's known floor).
+    weight (made first; the search's known floor). ``guard``: (P, 3) bool, rows with a
+    discrepancy of their own, used with ``target_excess``: their misfit may rise by at
+    most one per row over that floor (the pipeline guards the brightest sources, whose few
+    pixels a sum over every row would let the prior dim). The search then runs on
+    ``chi^2_0 + target_excess max(d_all / target_excess, d_guard / n_guard)``, ``d`` each
+    misfit's rise over the floor (both grow with ``lam``: the weight found meets both).
     """
     prob = data if isinstance(data, Problem) else make_problem(data, size)
     size = prob.size
@@ -170,6 +195,9 @@ def fit_map(
     x_init = jnp.full((6, size, size, 3), 1.0, jnp.float32) * prob.map_scale if x0 is None else jnp.asarray(x0.faces, jnp.float32)
     history = []
     cfg_linear = cfg._replace(positivity=False)
+    guard_rows = None if guard is None or not np.any(guard) else np.asarray(guard, bool)
+    if guard_rows is not None:
+        value, sigma = np.asarray(prob.value, np.float64), np.asarray(prob.sigma, np.float64)
 
     def run(lam, x_start, c=cfg_linear):
         args = prob.args(lam)
@@ -183,6 +211,9 @@ def fit_map(
             "converged": bool(st.result_ok), "finite": bool(st.finite), "loss": float(st.loss),
             "positivity": c.positivity, "loss_fn": c.loss,
         }
+        if guard_rows is not None:
+            r = (np.asarray(apply_operator(prob.op, x), np.float64) - value) / sigma
+            rec["chi2_guard"] = float(np.sum(np.where(guard_rows, r * r, 0.0)))
         history.append(rec)
         return x, rec
 
@@ -239,14 +270,22 @@ def fit_map(
                     and rec_lo["chi2"] > 1.5 * max(rec_lo["num_data"], 1)):
                 x_fit, rec = x_lo, rec_lo
             elif floor_misfit is not None:
-                x_fit, rec = discrepancy_search(run, x_init if known is None else known[1], lam_range,
-                                                max_solves - (known is not None), known=known, start=1.0,
+                search_run, search_known = run, known
+                if guard_rows is not None and target_excess is not None:
+                    search_run, search_known = _guarded(run, known, float(target_excess), int(guard_rows.sum()))
+                x_fit, rec = discrepancy_search(search_run, x_init if known is None else known[1], lam_range,
+                                                max_solves - (known is not None), known=search_known, start=1.0,
                                                 floor_misfit=floor_misfit, excess=target_excess)
+                if "chi2_all" in rec:
+                    rec = {**rec, "chi2": rec["chi2_all"]}
             else:
                 x_fit, rec = discrepancy_search(run, x_init, lam_range, max_solves)
             rule = ("discrepancy principle chi2 = N" if target_excess is None else
                     f"discrepancy principle on the estimated noise: chi2 = chi2_0 + dof = {tf:.3g} N "
                     f"(chi2_0 / N = {floor_misfit:.3g} at the smallest weight, dof = {float(target_excess):.0f})")
+            if guard_rows is not None and target_excess is not None:
+                rule += (f"; the {int(guard_rows.sum())} brightest rows' misfit rising by at most one per row "
+                         f"({rec.get('binding', 'all rows')} bind)")
             if (prior_weight == "auto" and target_excess is None and rec["finite"]
                     and rec["prior_weight"] <= lam_range[0] * 1.001 and rec["chi2"] > 1.5 * max(rec["num_data"], 1)):
                 # The model cannot reach the noise level at any weight: the smallest weight
