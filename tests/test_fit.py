@@ -238,17 +238,13 @@ def test_fit_probe_rough_ball_chooses_face_and_working_size():
     assert m["working_downsample"] >= 2 and m["ball_roughness"] == pytest.approx(0.3)
     assert m["lobe_samples_per_pixel"] >= 64
     assert res.report["ball_roughness"]["source"] == "ball"
-    # The lamps' edges a face-8 map cannot hold leave a heavy-tailed misfit (chi^2 / N 4.9 at
-    # the smallest weight in the estimated noise): the weight is chosen above it, off both bounds.
-    pw = res.report.prior_weight
-    print(res.report.noise, pw)
-    assert not pw.at_floor and not pw.at_ceiling
+    assert res.report["residual"]["chi2_per_datum"] < 2.5  # measured 1.71
     truth = np.asarray(procedural_sky(8, sky=sky).faces, np.float64)
     front = np.asarray(texel_directions(8))[..., 2] > 0.3  # the hemisphere the ball shows well
     est = np.asarray(res.map.faces, np.float64)
     rel = np.median(np.abs(est - truth)[front] / truth[front])
     print("median relative error, front texels", rel)
-    assert rel < 0.12  # measured 0.058 (0.075 with a fixed 2 % model error; face 8: each texel averages 11 degrees of the lamps' edges)
+    assert rel < 0.12  # measured 0.075 (face 8: each texel averages 11 degrees of the lamps' edges)
     # The roughness fitted instead of given: searched on a ball of at most 64 px radius,
     # then the photo reduced and the face chosen for the roughness found.
     fitted = F.fit_probe(photo, sphere=tuple(circle), fov=fov, ball="chrome", roughness="fit", uncertainty=False)

@@ -164,9 +164,8 @@ def test_fit_mitsuba_defaults_choose_face_and_prior_weight_from_the_data():
     """A Mitsuba-rendered mirror ball (128^2 photo of potsdamer_platz, outline given),
     every choice left to fit_probe's defaults: the face coarse to fine by GCV (the old
     fixed rule of 8 pixels per texel gave face 8). Scored at the face chosen, over the
-    texels the photo determines, against the map rasterised there. The model error is
-    estimated from the least-smoothed fit and the prior weight chosen on that noise, off
-    both bounds of its search (at a fixed 2 % model error it sat at the floor, 3.2 %)."""
+    texels the photo determines, against the map rasterised there. A prior weight left at
+    the search's floor is reported as a warning."""
     import jax.numpy as jnp
 
     from envmap_jax.inverse import fit_probe, photo_from_array
@@ -183,8 +182,5 @@ def test_fit_mitsuba_defaults_choose_face_and_prior_weight_from_the_data():
     rel = np.median(np.abs(est - ref)[obs] / np.maximum(ref[obs], 1e-6))
     print(VARIANT, "face", fit.map.size, "levels", rep.face.levels, "prior weight", rep.prior_weight, "median", rel)
     assert [lv.size for lv in rep.face.levels][-1] >= fit.map.size >= 16  # measured: levels 8, 16, 32 -> 32
-    assert rel < 0.05  # measured 0.026 (0.032 at the floor weight of a fixed 2 % model error)
-    assert not rep.prior_weight.at_floor and not rep.prior_weight.at_ceiling
-    assert not any("bound" in w for w in rep.warnings)
-    est = rep.noise["estimate"]
-    assert 0.0 < est["model_error"] < 0.05 and est["photo_scale"] == 1.0  # measured k = 0.0075
+    assert rel < 0.05  # measured 0.032 at the floor weight (0.0135 with prior_weight="model_error")
+    assert rep.prior_weight.at_floor == any("lower bound" in w for w in rep.warnings)

@@ -287,12 +287,12 @@ def add_fit_parser(sub) -> None:
                    help="put the map in the world frame: the camera's orientation in degrees (R_y R_x R_z, "
                         "camera-to-world; a camera looking straight up is 0,90,0; docs/conventions.md)")
     s.add_argument("--report", default=None, metavar="F", help="JSON report of the fit")
-    s.add_argument("--model-error", default="auto",
-                   help="model error relative to the local maximum, added to the noise: auto (estimated from the "
-                        "least-smoothed fit; the report says what) or a number")
+    s.add_argument("--model-error", default="0.02",
+                   help="model error relative to the local maximum, added to the noise: a number (default 0.02) or "
+                        "auto (estimated from the least-smoothed fit; the report says what and whether it was used)")
     s.add_argument("--loss", default="auto", choices=["auto", "l2", "huber", "cauchy"],
                    help="data loss (auto: l2; a robust loss drops a sun's energy, and several views' photographers are masked)")
     s.add_argument("--prior-weight", default="auto", metavar="W",
-                   help="smoothness weight: auto (discrepancy principle on the estimated noise: chi2 = chi2_0 + dof; with a given --model-error, chi2 = N, the smallest weight with a warning where that is out of reach), discrepancy, model_error (discrepancy with the model error estimated from the least-smoothed fit), gcv, misfit, or a number")
+                   help="smoothness weight: auto (discrepancy principle chi2 = N, the smallest weight with a warning where that is out of reach; with --model-error auto, chi2 = chi2_0 + dof on the estimated noise), discrepancy, model_error (discrepancy with the model error estimated from the least-smoothed fit), gcv, misfit, or a number")
     s.add_argument("--progress", action="store_true", help="print the solver's progress")
     s.set_defaults(func=cmd_fit)

@@ -89,7 +89,7 @@ class FitConfig:
     face_criterion: Literal["gcv", "cap"] = "gcv"
     interpolation: InterpolationChoice = "auto"
     orthographic: Union[bool, None] = None
-    model_error: Union[float, Literal["auto"]] = "auto"
+    model_error: Union[float, Literal["auto"]] = 0.02
     spp: int = 2
     margin: Union[float, None] = None
     max_radius: int = 448

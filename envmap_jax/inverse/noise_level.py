@@ -19,14 +19,18 @@ so ``x_0`` is what the texels can fit and the residual ``r = A x_0 - y`` is what
 cannot): where the model holds, ``E r_p^2 = (1 - h_p) sigma_p^2`` with leverage
 ``h_p``, on average ``dof / N`` (``dof``: the texel channels the pixels determine). A
 sun finer than a texel leaves a residual no weight removes, in a few pixels, many sigma
-out: the scale is therefore matched by the *median*, not the mean,
+out: the scale is therefore matched by *medians*, not means. The misfit a cube cannot
+hold sits in the bright part of the photo (near a sun, a lamp's edge), where ``k M``
+dominates, while the dark majority sees the photo's noise; one median over all pixels
+would see only the latter. So the entries are binned by ``t^2 = M^2 / sigma_photo^2``
+(16 bins of equal count), and in each
 
-    median_p  r_p^2 / sigma_p^2(k, s)  =  q (1 - dof / N),      q = 0.4549 (median of chi^2_1),
+    median_b  r^2 / sigma_photo^2  =  q (1 - dof / N) (s^2 + k^2 t_b^2),     q = 0.4549 (median of chi^2_1),
 
-solved for ``k`` at ``s = 1`` (bisection in ``log k``; the left side falls as ``k`` grows),
-or, when ``k = 0`` already over-explains it, for ``s <= 1`` (in closed form). The
-entries a clipped pixel censors are left out; above ``2^18`` entries a fixed subsample
-(seed 0) is used.
+``t_b^2`` the bin's median, is fitted for ``s^2, k^2 >= 0`` by non-negative least squares
+in relative terms (each bin's median has the same relative error). The entries a
+clipped pixel censors are left out; above ``2^18`` entries a fixed subsample (seed 0) is
+used.
 
 The prior weight is then chosen by the discrepancy principle on that noise, with the
 unmodelled residual held as it is: ``chi^2(lam) = chi^2_0 + dof`` (where the model holds,
@@ -44,6 +48,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
+from scipy.optimize import nnls
 
 from .data import ProbeData
 from .operator import apply_operator
@@ -52,12 +57,13 @@ from .problem import Problem, with_sigma
 
 _MEDIAN_CHI2_1 = 0.45493642311957283
 _MAX_ENTRIES = 1 << 18
+_BINS = 16
 
 
 class NoiseLevel(NamedTuple):
     """The estimate of :func:`estimate_noise_level` (module doc).
 
-    ``model_error`` ``k`` and ``photo_scale`` ``s``; ``dof`` the texel channels the
+    ``model_error`` ``k`` and ``photo_scale`` ``s`` (either may be 0); ``dof`` the texel channels the
     pixels determine (the leverage correction); ``num_data`` the active entries of the
     least-smoothed fit; ``floor_misfit`` its ``chi^2 / N`` in the estimated noise,
     ``target_misfit`` the discrepancy target ``(chi^2_0 + dof) / N``; ``window`` the
@@ -77,7 +83,8 @@ class NoiseLevel(NamedTuple):
     def rule(self) -> str:
         return (f"sigma^2 = s^2 sigma_photo^2 + (k M)^2, M the local maximum over {self.window}x{self.window} pixels; "
                 f"k = {self.model_error:.3g}, s = {self.photo_scale:.3g} from the least-smoothed fit at face {self.face}: "
-                f"median r^2 / sigma^2 = 0.455 (1 - dof / N), dof = {self.dof:.0f} of N = {self.num_data}")
+                f"per bin of M / sigma_photo, median r^2 / sigma_photo^2 = 0.455 (1 - dof / N) (s^2 + k^2 M^2 / "
+                f"sigma_photo^2), dof = {self.dof:.0f} of N = {self.num_data}")
 
     def to_dict(self) -> dict:
         return {"model_error": self.model_error, "photo_scale": self.photo_scale, "dof": self.dof,
@@ -111,8 +118,23 @@ def determined_dof(problem: Problem) -> float:
     return min(3.0 * min(float(seen.sum()), float(problem.op.num_pixels)), 0.99 * max(n, 1.0))
 
 
-def _median_ratio(r2, sp2, m2, k, s):
-    return float(np.median(r2 / (s * s * sp2 + k * k * m2)))
+def _binned_scale(r2, sp2, m2, target: float, bins: int = _BINS) -> tuple[float, float]:
+    """``(s, k)`` from the residual (module doc): per bin of ``t^2 = M^2 / sigma_photo^2``
+    (equal counts), ``median(r^2 / sigma_photo^2) / target`` against ``s^2 + k^2 t^2``
+    at the bin's median ``t^2``, fitted in relative terms (each bin's median has the same
+    relative error), non-negative."""
+    t2 = m2 / sp2
+    ratio = r2 / sp2
+    order = np.argsort(t2, kind="stable")
+    rows, ys = [], []
+    for g in np.array_split(order, min(bins, max(order.size // 50, 1))):
+        if g.size == 0:
+            continue
+        rows.append([1.0, float(np.median(t2[g]))])
+        ys.append(max(float(np.median(ratio[g])) / target, 1e-30))
+    a = np.asarray(rows) / np.asarray(ys)[:, None]
+    (s2, k2), _ = nnls(a, np.ones(len(ys)))
+    return math.sqrt(max(s2, 0.0)), math.sqrt(max(k2, 0.0))
 
 
 def estimate_noise_level(photo, data: ProbeData, problem: Problem, x0, window: int) -> tuple[NoiseLevel, ProbeData, Problem]:
@@ -148,21 +170,7 @@ def estimate_noise_level(photo, data: ProbeData, problem: Problem, x0, window: i
     # The same floor as probe_data's: a noise-free photo stays well posed.
     floor = 1e-4 * max(float(np.median(y[keep])) if keep.any() else 1.0, 1e-12)
     sp2 = np.maximum(sp2, floor * floor)
-    k, s = 0.0, 1.0
-    if _median_ratio(r2, sp2, m2, 0.0, 1.0) > target:
-        lo, hi = math.log(1e-6), math.log(10.0)
-        if _median_ratio(r2, sp2, m2, math.exp(hi), 1.0) > target:
-            k = math.exp(hi)
-        else:
-            for _ in range(40):
-                mid = 0.5 * (lo + hi)
-                if _median_ratio(r2, sp2, m2, math.exp(mid), 1.0) > target:
-                    lo = mid
-                else:
-                    hi = mid
-            k = math.exp(hi)
-    else:
-        s = math.sqrt(max(_median_ratio(r2, sp2, m2, 0.0, 1.0) / target, 1e-12))
+    s, k = _binned_scale(r2, sp2, m2, target)
     sigma = np.sqrt(np.maximum(s * s * sp * sp, floor * floor) + np.square(k * m)).astype(np.float32)
     active = (~cen) | (r < 0)
     chi2 = float(np.sum(np.where(active, np.square(r) / np.square(sigma.astype(np.float64)), 0.0)))

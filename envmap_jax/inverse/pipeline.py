@@ -258,6 +258,13 @@ class FaceSearch(NamedTuple):
     floor_misfit: float | None = None  # chi^2 / N of ``start`` (a least-smoothed fit)
 
 
+# The estimated noise is used when the least-smoothed fit's misfit in it is at most this
+# per datum. Mitsuba's balls under real maps leave 5-21 (lamps' edges, a 2e5 sun over a
+# few pixels) and gain from the estimate; the analytic sky's 0.27-degree sun, far finer
+# than a pixel, leaves 880, and the discrepancy then answers to its pixels alone.
+_ESTIMATE_MAX_MISFIT = 50.0
+
+
 def _least_smoothed(prob: Problem, config: FitConfig) -> CubeMap:
     """The least-smoothed map of ``prob`` (the face search's fit at each level)."""
     fit = fit_map(prob, prior_weight=10.0 * float(config.prior_range[0]), loss="l2", prior="smooth", positivity=False,
@@ -505,15 +512,21 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
         face, data, samples = search.choice, search.data, search.samples
         prob, start, floor_misfit, excess, level = search.problem, search.start, search.floor_misfit, None, None
         window = texel_window(loc.view.circle.r, face.size)
+        used = False
         if cfg.model_error == "auto":
             if start is None:
                 start = _least_smoothed(prob, cfg)
-            level, data, prob = estimate_noise_level(loc.work, data, prob, start.faces, window)
-            floor_misfit, excess = None, level.dof
+            level, est_data, est_prob = estimate_noise_level(loc.work, data, prob, start.faces, window)
+            # The estimate describes the misfit only where what it leaves out is small: a
+            # sun finer than a texel can hold chi^2_0 / N at hundreds in the estimated noise,
+            # and the discrepancy on it would then answer to those few pixels alone.
+            used = level.floor_misfit <= _ESTIMATE_MAX_MISFIT
+            if used:
+                data, prob, floor_misfit, excess = est_data, est_prob, None, level.dof
         fit = fit_map(prob, prior_weight=cfg.prior_weight, solver=cfg.solver, loss=loss, prior=cfg.prior,
                       delta=cfg.delta, lam_range=tuple(cfg.prior_range), max_solves=cfg.max_solves,
                       progress=cfg.progress, x0=start, floor_misfit=floor_misfit, target_excess=excess,
-                      guard=None if level is None else bright_rows(data))
+                      guard=bright_rows(data) if used else None)
         t_fit = time.perf_counter()
         cube = fit.cube
         std, method = (None, None)
@@ -542,8 +555,16 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
     resid[np.asarray(samples.pixel)] = model_val - lin
     window = texel_window(loc.view.circle.r, face.size if cfg.model == "cube" else wface)
     noise = {"median_sigma": float(np.median(sig)), "relative": float(np.median(sig) / max(float(np.median(lin)), 1e-12))}
-    if level is not None:
+    if level is not None and used:
         noise.update(model_error=level.model_error, model_error_rule="estimated: " + level.rule, estimate=level.to_dict())
+    elif level is not None:
+        noise.update(model_error=cfg.provisional_model_error,
+                     model_error_rule=(f"fixed at {cfg.provisional_model_error:g} of the local maximum over {window}x{window} "
+                                       f"pixels: the estimate (k = {level.model_error:.3g}, s = {level.photo_scale:.3g}) "
+                                       f"leaves chi2_0 / N = {level.floor_misfit:.3g} > {_ESTIMATE_MAX_MISFIT:g} at the "
+                                       "smallest weight (a misfit the noise model does not describe: a source finer "
+                                       "than a texel, a ball that is not ideal)"),
+                     estimate=level.to_dict(), estimate_used=False)
     else:
         noise.update(model_error=cfg.provisional_model_error,
                      model_error_rule=("given" if cfg.model_error != "auto" else "fixed (the parametric model)")
