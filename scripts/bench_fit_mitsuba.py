@@ -15,12 +15,12 @@ For each Poly Haven map (area-averaged to a small lat-long first):
                     looking down -Z, vertical fov 50 deg, outline about 0.45 of the
                     half-height): its outline is an ellipse. Given: the least-squares
                     circle through the exact outline (what a user measures); auto: detected.
-  2. envmap_jax.fit_probe with its defaults (face size by GCV coarse to fine; the model
-     error estimated from the least-smoothed fit, envmap_jax.inverse.noise_level; the
-     prior weight by the discrepancy principle on it; l2 loss for one view; the area texel
-     model where the photo holds a bright source). Mitsuba's photos are noise free, so
-     the noise is the model error, k times the local maximum over ~3 texels
-     (envmap_jax.inverse.photo.local_max_noise). --model-error 0.02 fixes k (the old default).
+  2. envmap_jax.fit_probe with its defaults (face size by GCV coarse to fine; the prior
+     weight by the discrepancy principle; l2 loss for one view; the area texel model where
+     the photo holds a bright source). Mitsuba's photos are noise free, so the noise is
+     the model error, 2 % of the local maximum over ~3 texels
+     (envmap_jax.inverse.photo.local_max_noise); --model-error auto estimates it instead
+     (envmap_jax.inverse.noise_level).
   3. The recovered map against the truth over the texels the posterior std calls
      observed (PSNR after a log-space exposure scale, log-RMSE, power ratio), and the
      three-sphere protocol: diffuse (albedo 0.8), GGX perceptual roughness 0.3
@@ -189,13 +189,15 @@ def main(argv=None):
     ap.add_argument("--maps", default=",".join(MAPS))
     ap.add_argument("--kinds", default="chrome-hdr,chrome-ldr,chrome-offaxis,chrome-offaxis-auto",
                     help="of chrome-hdr, mirror-hdr, chrome-ldr, chrome-offaxis, chrome-offaxis-auto")
-    ap.add_argument("--model-error", default="auto", help="fit_probe's model_error: auto (estimated) or a number")
+    ap.add_argument("--model-error", default=None,
+                    help="fit_probe's model_error: auto (estimated) or a number (default: fit_probe's, 0.02)")
     ap.add_argument("--fixed-face", action="store_true", help="face by the old rule (8 ball pixels per texel)")
     ap.add_argument("--loss", default="auto", help="fit_probe loss (auto = l2 for one view; huber treats a sun as an outlier)")
     args = ap.parse_args(argv)
     global FIXED_FACE
     FIXED_FACE = bool(args.fixed_face)
     from envmap_jax import testing as E
+    from envmap_jax.inverse.config import DEFAULTS
 
     try:
         variant = E.mitsuba_variant()
@@ -211,7 +213,8 @@ def main(argv=None):
     for name in args.maps.split(","):
         truth = load_truth(name, map_height)
         for kind in args.kinds.split(","):
-            me = args.model_error if args.model_error == "auto" else float(args.model_error)
+            me = (DEFAULTS.model_error if args.model_error is None else
+                  args.model_error if args.model_error == "auto" else float(args.model_error))
             row, im = run_case(truth, kind, photo_size, render_size, spp, args.loss, me)
             row["map"] = name
             row["map_size"] = [map_height, 2 * map_height]
@@ -221,7 +224,7 @@ def main(argv=None):
             table.append(row)
             _print_row(row)
     summary = {"variant": variant, "fov_deg": FOV, "fill": FILL, "off_axis": OFF_AXIS, "quick": args.quick,
-               "loss": args.loss, "model_error": args.model_error,
+               "loss": args.loss, "model_error": DEFAULTS.model_error if args.model_error is None else args.model_error,
                "targets": {"diffuse_angular_deg": 1.0, "si_rmse": 0.05, "radiance_median_rel": 0.05, "fit_s": 15.0},
                "rows": table}
     with open(os.path.join(args.out, "bench_fit_mitsuba.json"), "w") as fh:
