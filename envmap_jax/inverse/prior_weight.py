@@ -288,4 +288,3 @@ def discrepancy_search(run, x_init, lam_range, max_solves, *, target_factor: flo
         if miss(rec) <= miss(best[1]) + tie:
             best = (x_cur, rec)
     return best
-
