@@ -259,9 +259,9 @@ class FaceSearch(NamedTuple):
 
 
 # The estimated noise is used when the least-smoothed fit's misfit in it is at most this
-# per datum. Mitsuba's balls under real maps leave 5-21 (lamps' edges, a 2e5 sun over a
-# few pixels) and gain from the estimate; the analytic sky's 0.27-degree sun, far finer
-# than a pixel, leaves 880, and the discrepancy then answers to its pixels alone.
+# per datum. Above it the misfit is dominated by what the noise model does not describe
+# (a sun over a few pixels, far finer than a texel), and a discrepancy on it would answer
+# to those pixels alone (bench_fit_mitsuba.py --quick --model-error auto lists the values).
 _ESTIMATE_MAX_MISFIT = 50.0
 
 
