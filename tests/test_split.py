@@ -10,8 +10,17 @@ import pytest
 import envmap_jax.maps.procedural as pr
 from envmap_jax.lighting.lights import Lights, luminance
 from envmap_jax.lighting.quadrature import env_texels
-from envmap_jax.lighting.split import find_light_clusters, footprint_lights, split_env, split_lights
-from envmap_jax.lighting.split_specular import cap_points, disc_point_count, shade_lights_ggx
+from envmap_jax.lighting.split import (
+    core_clusters,
+    find_light_clusters,
+    footprint_lights,
+    footprint_per_axis,
+    split_env,
+    split_lights,
+)
+from envmap_jax.lighting.split_specular import LIGHT_CHUNK, cap_points, disc_point_count, prefilter_split, shade_lights_ggx
+from envmap_jax.lighting.specular import lobe_width
+from envmap_jax.maps.latlong import LatLong
 
 
 @pytest.fixture(scope="module")
@@ -103,3 +112,78 @@ def test_footprint_lights_carry_the_disc_power(sky):
     d = np.asarray(split.lights.directions)[np.repeat(np.asarray(clusters.labels), 16)]
     ang = np.degrees(np.arccos(np.clip(np.sum(np.asarray(fp.directions) * d, -1), -1, 1)))
     assert ang.max() < 2 * 180.0 / 64 + max(np.degrees(np.asarray(split.lights.angular_radius)))
+
+
+def _glow_sky(height: int = 128) -> LatLong:
+    """The procedural sky with a wide faint glow around its sun (radiance 6 over 5 degrees: above
+    the light threshold, ~4, but far below the sun's texels, ~1e4)."""
+    sky = pr.procedural_sky(height, "latlong")
+    d = np.asarray(env_texels(sky)[0]).reshape(height, 2 * height, 3)
+    sun = pr.default_sky().lights[0].direction
+    ang = np.degrees(np.arccos(np.clip(d @ sun, -1.0, 1.0)))
+    img = np.asarray(sky.image).copy()
+    img += np.where(ang < 5.0, 6.0, 0.0)[..., None]
+    return LatLong(jnp.asarray(img, jnp.float32))
+
+
+def test_core_clusters_return_the_glow_to_the_residual_and_keep_energy():
+    env = _glow_sky()
+    clusters = find_light_clusters(env)
+    core = core_clusters(env, clusters, 1e-3)
+    n_all, n_core = int(clusters.texels.shape[0]), int(core.texels.shape[0])
+    before = np.bincount(np.asarray(clusters.labels), minlength=clusters.num_lights)
+    after = np.bincount(np.asarray(core.labels), minlength=clusters.num_lights)
+    # The sun (the most powerful light, label 0) keeps its own texel or two (measured 1 of 49);
+    # the other lights' texels are all within 1e-3 of their own peaks' excess and stay.
+    assert 1 <= after[0] <= 4 and before[0] >= 20, (before, after)
+    np.testing.assert_array_equal(after[1:], before[1:])
+    assert core.num_lights == clusters.num_lights and core.threshold == clusters.threshold
+    split = split_lights(env, core)
+    _, omega, values = env_texels(env)
+    _, _, res = env_texels(split.residual)
+    total = np.asarray(values, np.float64).T @ omega
+    parts = np.asarray(split.lights.intensities, np.float64).sum(0) + np.asarray(res, np.float64).T @ omega
+    np.testing.assert_allclose(parts, total, rtol=2e-6)
+    # The sun's power stays in the lights: the glow's excess is what moves (under 1 % here).
+    full = split_lights(env, clusters)
+    kept = float(np.asarray(split.lights.intensities).sum()) / float(np.asarray(full.lights.intensities).sum())
+    assert 0.9 < kept <= 1.0 + 1e-6, kept
+    assert dict(core.report)["core_texels"] == n_core
+
+
+def test_footprint_points_follow_the_lobe_and_texel():
+    # 0.35-degree texels (a 512-row map) under a 0.74-degree lobe: one point per texel; 1.4-degree
+    # texels: four per axis (the tent's shape is inside the lobe); never more than four.
+    assert footprint_per_axis(512, np.radians(0.74)) == 1
+    assert footprint_per_axis(128, np.radians(0.74)) == 4
+    assert footprint_per_axis(64, np.radians(0.01)) == 4
+    assert footprint_per_axis(128, np.radians(2.0)) == 2
+
+
+def test_many_lights_are_shaded_in_chunks_exactly():
+    """Past LIGHT_CHUNK lights the shading scans over chunks; it sums the same terms."""
+    rng = np.random.default_rng(3)
+    j = 3 * LIGHT_CHUNK + 5
+    d = rng.normal(size=(j, 3)) + [0.0, 0.0, 2.0]
+    lights = Lights(jnp.asarray(d / np.linalg.norm(d, axis=-1, keepdims=True), jnp.float32),
+                    jnp.asarray(rng.uniform(0.5, 2.0, (j, 3)), jnp.float32), jnp.zeros((j,), jnp.float32))
+    n = rng.normal(size=(40, 3)) * [0.3, 0.3, 0.1] + [0, 0, 1]
+    n = jnp.asarray(n / np.linalg.norm(n, axis=-1, keepdims=True), jnp.float32)
+    v = jnp.asarray(np.tile([0.0, 0.0, 1.0], (40, 1)), jnp.float32)
+    one = lambda c: jnp.ones(c.shape + (3,), c.dtype)
+    got = np.asarray(shade_lights_ggx(lights, n, v, 0.3, one, 1), np.float64)
+    ref = sum(np.asarray(shade_lights_ggx(Lights(lights.directions[i:i + 1], lights.intensities[i:i + 1],
+                                                 lights.angular_radius[i:i + 1]), n, v, 0.3, one, 1), np.float64)
+              for i in range(j))
+    np.testing.assert_allclose(got, ref, rtol=2e-5, atol=1e-7 * float(np.max(ref)))
+
+
+def test_a_narrow_lobe_shades_only_the_lights_core():
+    """r = 0.1 under a sun with a wide glow: footprint points for the core only, not the glow."""
+    env = _glow_sky(128)
+    pre = prefilter_split(env, 0.1)
+    info = pre.describe()
+    assert pre.shading_lights is not None
+    per_axis = footprint_per_axis(128, lobe_width(0.1))
+    assert pre.lights.num_lights == info["core_texels"] * per_axis ** 2
+    assert info["core_texels"] <= int(find_light_clusters(env).texels.shape[0]) - 40  # the glow's 48 texels left

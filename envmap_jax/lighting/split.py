@@ -47,7 +47,7 @@ from .lights import Lights, luminance
 from .quadrature import env_texels, map_layout, texel_angular_size, texel_geometry
 
 __all__ = ["LightClusters", "LightSplit", "find_light_clusters", "split_lights", "split_env", "select_clusters",
-           "footprint_lights"]
+           "core_clusters", "footprint_lights", "footprint_per_axis"]
 
 DEFAULT_CONTRAST = 8.0
 DEFAULT_MAX_LIGHTS = 8
@@ -232,6 +232,38 @@ def select_clusters(clusters: LightClusters, keep) -> LightClusters:
     report = tuple(clusters.report) + (("clusters_returned_to_residual", int((~keep).sum())),)
     return LightClusters(jnp.asarray(np.asarray(clusters.texels)[sel], jnp.int32), jnp.asarray(lab[sel], jnp.int32),
                          clusters.threshold, int(keep.sum()), report)
+
+
+def core_clusters(env, clusters: LightClusters, fraction: float) -> LightClusters:
+    """Each light's core: its texels whose excess luminance ``lum_t - T`` is at least
+    ``fraction`` of the light's largest (the rest go back to the residual). Needs a concrete map.
+
+    A sun in a real panorama sits in a glow: thousands of texels just above ``T`` that
+    carry little of the light's power. Where a light is shaded texel by texel
+    (:func:`footprint_lights`), the glow would cost one point each for almost nothing;
+    in the residual it is smooth and sampled with the rest.
+    """
+    if clusters.num_lights == 0:
+        return clusters
+    _, _, values = env_texels(env)
+    idx = np.asarray(clusters.texels)
+    lab = np.asarray(clusters.labels)
+    excess = np.asarray(luminance(jnp.asarray(np.asarray(values)[idx])), np.float64) - clusters.threshold
+    peak = np.zeros(clusters.num_lights)
+    np.maximum.at(peak, lab, excess)
+    keep = excess >= float(fraction) * peak[lab]
+    report = tuple(clusters.report) + (("core_fraction", float(fraction)), ("core_texels", int(keep.sum())))
+    return LightClusters(jnp.asarray(idx[keep], jnp.int32), jnp.asarray(lab[keep], jnp.int32), clusters.threshold,
+                         clusters.num_lights, report)
+
+
+def footprint_per_axis(height: int, lobe_half_width: float, most: int = 4) -> int:
+    """Tent points per axis for a lat-long of ``height`` rows shaded by a lobe of half width
+    ``lobe_half_width`` (radians): enough that the points are at most half the lobe apart,
+    ``ceil(2 (pi / height) / w)``, within [1, most]. A lobe wider than two texels cannot
+    see the bilinear shape inside one."""
+    w = max(float(lobe_half_width), 1e-9)
+    return int(np.clip(np.ceil(2.0 * (np.pi / int(height)) / w), 1, int(most)))
 
 
 def _tent_offsets(per_axis: int) -> np.ndarray:

@@ -35,14 +35,21 @@ from .split import (
     DEFAULT_CONTRAST,
     DEFAULT_MAX_LIGHTS,
     LightSplit,
+    core_clusters,
     find_light_clusters,
     footprint_lights,
+    footprint_per_axis,
     select_clusters,
     split_lights,
 )
 
 WIDE_DEG = 5.0
 FOOTPRINT_RATIO = 1.0
+# Texels of a footprint-shaded light below this fraction of its peak excess go back to the
+# residual (split.core_clusters).
+CORE_FRACTION = 1e-3
+# Lights shaded at once: the work arrays are (pixels, LIGHT_CHUNK), whatever the count.
+LIGHT_CHUNK = 16
 
 __all__ = [
     "SplitSpecular",
@@ -134,6 +141,27 @@ def shade_lights_ggx(
 
 
 def _shade_group(lights, n, v, roughness, fresnel, num_points):
+    j = lights.num_lights
+    if j <= LIGHT_CHUNK:
+        return _shade_chunk(lights, n, v, roughness, fresnel, num_points)
+    # Many lights (texel footprints): a scan over chunks bounds memory at
+    # pixels x LIGHT_CHUNK; padding lights have zero power.
+    pad = (-j) % LIGHT_CHUNK
+    dtype = lights.intensities.dtype
+    dirs = jnp.concatenate([lights.directions, jnp.tile(jnp.asarray([[0.0, 0.0, 1.0]], dtype), (pad, 1))])
+    ints = jnp.concatenate([lights.intensities, jnp.zeros((pad, lights.intensities.shape[-1]), dtype)])
+    rad = jnp.concatenate([lights.angular_radius, jnp.zeros((pad,), dtype)])
+    k = (j + pad) // LIGHT_CHUNK
+    chunks = (dirs.reshape(k, LIGHT_CHUNK, 3), ints.reshape(k, LIGHT_CHUNK, -1), rad.reshape(k, LIGHT_CHUNK))
+
+    def body(acc, chunk):
+        return acc + _shade_chunk(Lights(*chunk), n, v, roughness, fresnel, num_points), None
+
+    acc, _ = jax.lax.scan(body, jnp.zeros(n.shape[:-1] + (ints.shape[-1],), dtype), chunks)
+    return acc
+
+
+def _shade_chunk(lights, n, v, roughness, fresnel, num_points):
     dtype = lights.intensities.dtype
     alpha = (jnp.asarray(roughness, dtype) ** 2)[..., None]
     t, b = frame(lights.directions)  # (J, 3)
@@ -208,6 +236,21 @@ def residual_sample_count(roughness: float) -> int:
     return 64
 
 
+@eqx.filter_jit
+def _split_program(env, clusters):
+    # One compiled program for the split: run eagerly, its ~30 array operations would each
+    # compile on their own (most of a first render's set-up time).
+    return split_lights(env, clusters)
+
+
+@eqx.filter_jit
+def _residual_chain(residual, base: int):
+    # The residual as a cube and its mip chain, one program (the chain's levels would
+    # otherwise compile operation by operation).
+    res = residual if isinstance(residual, CubeMap) else to_cube(residual, base)
+    return res, mipmap(res)
+
+
 def prefilter_split(
     env,
     roughness: float,
@@ -230,38 +273,45 @@ def prefilter_split(
             split-sum table).
         samples: samples per shading point (``"fis"``, default :func:`residual_sample_count`)
             or per texel (``"split_sum"``, default 32).
-        clusters: found outside jit, makes this jit/grad-able in ``env``.
+        clusters: found outside jit, makes this jit/grad-able in ``env`` (used as given:
+            no wide sources returned, no core taken).
         base_size: face of the residual cube (default: the power of two >= H/2 of a
             lat-long, at most 512; a CubeMap keeps its size).
     """
     roughness = float(roughness)
     if residual not in ("fis", "split_sum"):
         raise ValueError(f"residual must be 'fis' or 'split_sum'; got {residual!r}")
-    if clusters is None:
+    found_here = clusters is None
+    if found_here:
         clusters = find_light_clusters(env, contrast, max_lights)
-        split = split_lights(env, clusters)
+        split = _split_program(env, clusters)
         # A source wider than a quarter of the lobe (and than 5 degrees) is smooth at this
         # roughness: it goes back to the residual (sampled with it) rather than costing
         # many disc points. A sun always stays a light.
         wide = np.asarray(split.lights.angular_radius) > max(0.25 * lobe_width(roughness), np.radians(WIDE_DEG))
         if wide.any():
             clusters = select_clusters(clusters, ~wide)
-    split = split_lights(env, clusters)
-    base = _cube_base_size(env) if base_size is None else int(base_size)
-    res = split.residual if isinstance(split.residual, CubeMap) else to_cube(split.residual, base)
-    pref = None
-    if residual == "split_sum":
-        pref = prefilter_ggx_rotated(res, roughness, residual_face_size(res.size, roughness), samples or 32)
-        nsamp = 0
-    else:
-        nsamp = int(samples or residual_sample_count(roughness))
+    split = _split_program(env, clusters)
     radii = split.lights.angular_radius
     radii = np.full(split.num_lights, 0.01) if isinstance(radii, jax.core.Tracer) else np.asarray(radii)
     points = tuple(disc_point_count(float(a), roughness) for a in radii)
     shading = None
     if isinstance(env, LatLong) and split.num_lights and np.max(radii) > FOOTPRINT_RATIO * lobe_width(roughness):
         # The lobe is narrower than a light: shade the light's texel footprints (its true,
-        # bilinear shape), one directional point each, instead of a uniform disc.
-        shading = footprint_lights(env, clusters)
+        # bilinear shape), one directional point each, instead of a uniform disc. Of
+        # clusters found here only the light's core is shaded so; its faint glow rejoins
+        # the residual (clusters given are used as they are).
+        if found_here:
+            clusters = core_clusters(env, clusters, CORE_FRACTION)
+            split = _split_program(env, clusters)
+        shading = footprint_lights(env, clusters, footprint_per_axis(env.image.shape[0], lobe_width(roughness)))
         points = (1,) * shading.num_lights
-    return SplitSpecular(split, mipmap(res), pref, roughness, points, nsamp, shading)
+    base = _cube_base_size(env) if base_size is None else int(base_size)
+    res, chain = _residual_chain(split.residual, base)
+    pref = None
+    if residual == "split_sum":
+        pref = prefilter_ggx_rotated(res, roughness, residual_face_size(res.size, roughness), samples or 32)
+        nsamp = 0
+    else:
+        nsamp = int(samples or residual_sample_count(roughness))
+    return SplitSpecular(split, chain, pref, roughness, points, nsamp, shading)

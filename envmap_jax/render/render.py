@@ -139,6 +139,14 @@ def _visible(gbuf_mask) -> bool:
     return bool(np.asarray(gbuf_mask).any())
 
 
+@eqx.filter_jit
+def _sphere_hit_any(camera, sphere, width: int, height: int):
+    # One program: run eagerly, the rays and the intersection compile op by op (~50 small
+    # programs, a second or two of a first render).
+    o, d = _cam.generate_rays(camera, width, height, 1)
+    return jnp.any(_geo.intersect_sphere(o, d, sphere.center, sphere.radius).mask)
+
+
 def _concrete(*trees) -> bool:
     leaves = jax.tree_util.tree_leaves(trees)
     return not any(isinstance(x, jax.core.Tracer) for x in leaves)
@@ -217,8 +225,7 @@ def render(
     if isinstance(obj, Sphere):
         if require_visible and _concrete(camera, obj):
             # Cheap visibility check on a coarse pass (a 1-pixel-sample render of the mask).
-            o, d = _cam.generate_rays(camera, width, height, 1)
-            if not _visible(_geo.intersect_sphere(o, d, obj.center, obj.radius).mask):
+            if not _visible(_sphere_hit_any(camera, obj, int(width), int(height))):
                 raise CameraError("the sphere is not in the camera's view; check eye, target and fov")
         return _render_sphere(env, obj, material, camera, int(width), int(height), int(spp), key, opts)
 
