@@ -526,7 +526,7 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
         fit = fit_map(prob, prior_weight=cfg.prior_weight, solver=cfg.solver, loss=loss, prior=cfg.prior,
                       delta=cfg.delta, lam_range=tuple(cfg.prior_range), max_solves=cfg.max_solves,
                       progress=cfg.progress, x0=start, floor_misfit=floor_misfit, target_excess=excess,
-                      guard=bright_rows(data) if used else None)
+                      guard=bright_rows(data))
         t_fit = time.perf_counter()
         cube = fit.cube
         std, method = (None, None)

@@ -180,11 +180,13 @@ def fit_map(
     data (:mod:`.noise_level`: ``dof``), the target is ``chi^2(lam) = chi^2_0 +
     target_excess`` instead of ``N``, ``chi^2_0`` the misfit of a solve at the smallest
     weight (made first; the search's known floor). ``guard``: (P, 3) bool, rows with a
-    discrepancy of their own, used with ``target_excess``: their misfit may rise by at
-    most one per row over that floor (the pipeline guards the brightest sources, whose few
-    pixels a sum over every row would let the prior dim). The search then runs on
+    discrepancy of their own: their misfit may rise by at most one per row over that
+    floor (the pipeline guards the brightest sources, whose few pixels a sum over every
+    row would let the prior dim). The search then runs on
     ``chi^2_0 + target_excess max(d_all / target_excess, d_guard / n_guard)``, ``d`` each
     misfit's rise over the floor (both grow with ``lam``: the weight found meets both).
+    Without ``target_excess`` (the given noise), the floor is solved first and, where it
+    lies below ``N``, ``target_excess = N - chi^2_0``: the same ``chi^2 = N``, guarded.
     """
     prob = data if isinstance(data, Problem) else make_problem(data, size)
     size = prob.size
@@ -254,7 +256,19 @@ def fit_map(
         elif prior_weight in ("discrepancy", "auto"):
             known = None
             tf = 1.0
-            if target_excess is not None:
+            guard_fixed = False
+            if target_excess is None and guard_rows is not None:
+                # The fixed noise with guarded bright rows: the floor solved first; where
+                # chi2 = N lies above it, that target is chi2_0 + (N - chi2_0), searched with
+                # the guard as on an estimated noise.
+                x_lo, rec_lo = run(lam_range[0], x_init)
+                known = (lam_range[0], x_lo, rec_lo)
+                num = max(rec_lo["num_data"], 1)
+                floor_misfit = rec_lo["chi2"] / num
+                if rec_lo["finite"] and rec_lo["chi2"] < num:
+                    target_excess, guard_fixed = float(num - rec_lo["chi2"]), True
+                    tf = 1.0
+            elif target_excess is not None:
                 # The floor solved exactly under this noise: the target sits target_excess above it.
                 x_lo, rec_lo = run(lam_range[0], x_init)
                 known = (lam_range[0], x_lo, rec_lo)
@@ -280,7 +294,7 @@ def fit_map(
                     rec = {**rec, "chi2": rec["chi2_all"]}
             else:
                 x_fit, rec = discrepancy_search(run, x_init, lam_range, max_solves)
-            rule = ("discrepancy principle chi2 = N" if target_excess is None else
+            rule = ("discrepancy principle chi2 = N" if target_excess is None or guard_fixed else
                     f"discrepancy principle on the estimated noise: chi2 = chi2_0 + dof = {tf:.3g} N "
                     f"(chi2_0 / N = {floor_misfit:.3g} at the smallest weight, dof = {float(target_excess):.0f})")
             if guard_rows is not None and target_excess is not None:
