@@ -30,10 +30,14 @@ For each Poly Haven map (area-averaged to a small lat-long first):
      background): si-RMSE (relative, after the best scale) and mean RGB angular error.
      "oracle" rows: the truth rasterised to the same cube face, i.e. what the face size
      alone costs.
-Targets (issue 5): diffuse angular error < 1 deg, si-RMSE < 0.05.
+  4. --cli: each photo written as a user has it (float EXR, or 8-bit PNG for LDR) and
+     fitted by whole ``envmap-jax fit`` calls in fresh processes, the first with an empty
+     compile cache, the second with the cache the first left: the time a user waits.
+Targets: diffuse angular error < 1 deg, si-RMSE < 0.05, radiance median error <= 5 %,
+each whole fit call <= 15 s.
 Writes DIR/bench_fit_mitsuba.json and DIR/bench_fit_mitsuba.png.
 
-    python scripts/bench_fit_mitsuba.py [--quick] [--out notebooks/results]
+    python scripts/bench_fit_mitsuba.py [--quick] [--cli] [--out notebooks/results]
 """
 
 from __future__ import annotations
@@ -68,8 +72,56 @@ def load_truth(name: str, height: int) -> np.ndarray:
 OFF_AXIS = {"fov": 50.0, "fill": 0.45, "offset_deg": 15.0}
 
 
-def run_case(truth, kind: str, photo_size: int, render_size: int, spp: int, loss: str, rel="auto"):
-    """Render, fit and evaluate one photo; returns (row dict, images for the figure)."""
+def _write_photo(path: str, pixels: np.ndarray, ldr: bool):
+    """The photo as a user has it: 8-bit PNG codes for an LDR photo, float EXR for HDR."""
+    import OpenImageIO as oiio
+
+    if ldr:
+        spec = oiio.ImageSpec(pixels.shape[1], pixels.shape[0], 3, oiio.UINT8)
+        data = np.round(np.clip(pixels, 0.0, 1.0) * 255.0).astype(np.uint8)
+    else:
+        spec = oiio.ImageSpec(pixels.shape[1], pixels.shape[0], 3, oiio.FLOAT)
+        data = np.ascontiguousarray(pixels, np.float32)
+    out = oiio.ImageOutput.create(path)
+    if out is None or not out.open(path, spec) or not out.write_image(data) or not out.close():
+        raise OSError(f"could not write {path}: {oiio.geterror()}")
+
+
+def time_cli(pixels: np.ndarray, ldr: bool, sphere, fov: float, ball: str, rel) -> dict:
+    """Whole ``envmap-jax fit`` calls on the photo, each in a fresh process (interpreter,
+    imports, compilation and writing included): the first with an empty compile cache,
+    the second with the cache the first left."""
+    import subprocess
+    import tempfile
+
+    work = tempfile.mkdtemp(prefix="bench_fit_mitsuba_cli_")
+    photo = os.path.join(work, "ball.png" if ldr else "ball.exr")
+    _write_photo(photo, pixels, ldr)
+    env = dict(os.environ, XDG_CACHE_HOME=os.path.join(work, "cache"))
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    args = [sys.executable, "-m", "envmap_jax.cli", "fit", photo, "--fov", f"{fov:g}", "--ball", ball,
+            "--model-error", str(rel)]
+    if sphere != "auto":
+        args += ["--sphere", ",".join(f"{v:.4f}" for v in sphere)]
+    out = {}
+    for label in ("first_s", "cached_s"):
+        outp = os.path.join(work, f"{label}.exr")
+        rep = os.path.join(work, f"{label}.json")
+        t0 = time.perf_counter()
+        r = subprocess.run(args + ["--out", outp, "--report", rep], env=env, capture_output=True, text=True)
+        out[label] = time.perf_counter() - t0
+        if r.returncode != 0:
+            out["error"] = f"exit {r.returncode}: {r.stderr.strip()[-300:]}"
+            break
+        with open(rep) as fh:
+            out[label.replace("_s", "_face")] = json.load(fh)["face"]["size"]
+    return out
+
+
+def run_case(truth, kind: str, photo_size: int, render_size: int, spp: int, loss: str, rel="auto",
+             cli: bool = False):
+    """Render, fit and evaluate one photo; returns (row dict, images for the figure).
+    ``cli``: also time whole ``envmap-jax fit`` calls on it (:func:`time_cli`)."""
 
     from envmap_jax.errors import SphereNotFoundError
     from envmap_jax.inverse import choose_cube_size, fit_probe, photo_from_array
@@ -119,6 +171,8 @@ def run_case(truth, kind: str, photo_size: int, render_size: int, spp: int, loss
         "clipped_fraction_ball": rep["model"]["clipped_fraction"], "sphere": rep["sphere"],
         "fit_time_breakdown_s": rep["time_s"],
     })
+    if cli:
+        row["cli"] = time_cli(shown if shown is not None else hdr, shown is not None, sphere, fov, ball, rel)
     row["model_error"] = rep.noise.get("model_error")
     row["model_error_rule"] = rep.noise.get("model_error_rule")
     if sphere == "auto":
@@ -191,6 +245,8 @@ def main(argv=None):
                     help="of chrome-hdr, mirror-hdr, chrome-ldr, chrome-offaxis, chrome-offaxis-auto")
     ap.add_argument("--model-error", default=None,
                     help="fit_probe's model_error: auto (estimated) or a number (default: fit_probe's, 0.02)")
+    ap.add_argument("--cli", action="store_true",
+                    help="also time whole `envmap-jax fit` calls on each photo (fresh processes, empty then warm cache)")
     ap.add_argument("--fixed-face", action="store_true", help="face by the old rule (8 ball pixels per texel)")
     ap.add_argument("--loss", default="auto", help="fit_probe loss (auto = l2 for one view; huber treats a sun as an outlier)")
     args = ap.parse_args(argv)
@@ -215,7 +271,7 @@ def main(argv=None):
         for kind in args.kinds.split(","):
             me = (DEFAULTS.model_error if args.model_error is None else
                   args.model_error if args.model_error == "auto" else float(args.model_error))
-            row, im = run_case(truth, kind, photo_size, render_size, spp, args.loss, me)
+            row, im = run_case(truth, kind, photo_size, render_size, spp, args.loss, me, cli=args.cli)
             row["map"] = name
             row["map_size"] = [map_height, 2 * map_height]
             if im is not None:
@@ -252,6 +308,10 @@ def _print_row(row):
     if orc:
         print(f"{'  (oracle: truth on the same cube)':70s}" + " ".join(f"{orc[m]['si_rmse']:12.4f}" for m in mats)
               + f" {orc['diffuse']['angular_deg']:8.3f}")
+    if "cli" in row:
+        c = row["cli"]
+        print(f"  whole fit call: first {c.get('first_s', float('nan')):.1f} s, cached {c.get('cached_s', float('nan')):.1f} s"
+              + (f" ({c['error']})" if "error" in c else ""))
     if "detection_error_px" in row:
         print(f"  detected sphere: centre off by {row['detection_error_px']['centre']:.2f} px, radius by "
               f"{row['detection_error_px']['radius']:+.2f} px; clipped fraction {row['clipped_fraction_ball']:.3f}")

@@ -236,7 +236,7 @@ def bench_sun(quick: bool = False, out: str | None = None):
             "jax.block_until_ready(im); print(time.perf_counter()-t)")
     hdr = ROOT.parent / "shared" / "data" / "envmaps" / "polyhaven_1k" / "rooitou_park_1k.hdr"
     if hdr.exists():
-        for r in ((0.3,) if quick else (0.1, 0.3, 0.6)):
+        for r in (0.1, 0.3, 0.6):
             t0 = time.perf_counter()
             res = subprocess.run([sys.executable, "-c", code.format(p=hdr, r=r)], capture_output=True, text=True,
                                  cwd=str(ROOT), env={**os.environ, "JAX_COMPILATION_CACHE_DIR": ""})
@@ -248,9 +248,9 @@ def bench_sun(quick: bool = False, out: str | None = None):
         import OpenImageIO as oiio
 
         env = LatLong(jnp.asarray(oiio.ImageBuf(str(hdr)).get_pixels(oiio.FLOAT)[..., :3]))
-        for r in (0.3,):
+        for r in (0.1, 0.3, 0.6):
             pre = prefilter_split(env, r)
-            for spp in (1, 4):
+            for spp in ((1, 4) if r == 0.3 else (1,)):
                 t, _ = _timed(lambda: render(env, "sphere", f"ggx:{r}", cam.look_at(), 512, 512, spp,
                                              prefiltered=pre), repeats=2)
                 first.append({"frame_512": True, "roughness": r, "spp": spp, "seconds": t})
@@ -260,6 +260,12 @@ def bench_sun(quick: bool = False, out: str | None = None):
     (outd / "bench_render_sun.json").write_text(json.dumps({"cases": rows, "timings": first}, indent=2))
     print(f"wrote {outd / 'bench_render_sun.json'}")
     _sun_table(rows)
+    for t in first:
+        if t.get("frame_512"):
+            print(f"512^2 frame, r = {t['roughness']}, {t['spp']} spp: {t['seconds']:.2f} s (target 0.3 s)")
+        else:
+            print(f"first 256^2 render of the 1k map, r = {t['roughness']}, fresh process: "
+                  f"{t['process_wall_s']:.1f} s (target 10 s)")
 
 
 def _sun_table(rows):

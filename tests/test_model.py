@@ -5,7 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from envmap_jax import inverse as F
 from envmap_jax.errors import MaterialError
+from envmap_jax.inverse.problem import SolveConfig, bucket_size, pad_problem, residuals
+from envmap_jax.inverse.solve import _solve_jit
+from envmap_jax.maps.procedural import procedural_sky
 from envmap_jax.maps.cubemap import CubeMap
 from envmap_jax.inverse import (
     ProbeView, SphereCircle, apply_operator, ball_samples, choose_cube_size, parse_ball, probe_operator,
@@ -139,3 +143,54 @@ def test_choose_cube_size():
     assert choose_cube_size(206_000) == 64  # 512^2 photo of a mirror ball
     assert choose_cube_size(3 * 6 * 8 * 8 * 8) == 8
     assert choose_cube_size(10) == 4
+
+
+def test_bucket_size_rounds_up_within_a_step():
+    sizes = [bucket_size(n) for n in range(1, 5000)]
+    assert all(b >= n for n, b in zip(range(1, 5000), sizes))
+    assert all(b1 <= b2 for b1, b2 in zip(sizes, sizes[1:]))  # monotone
+    # One step is 2^(1/4): no bucket is more than that above what it holds.
+    assert all(b <= np.ceil(n * 2 ** 0.25) + 1 for n, b in zip(range(1, 5000), sizes))
+    assert len(set(sizes)) < 60  # 4 buckets per octave: ~50 below 5000, not thousands of shapes
+
+
+def test_padded_problem_has_the_same_objective_and_solution():
+    """The solve on the bucket-padded problem (what fit_map runs) equals the solve on the
+    problem itself: the residuals agree on the real pixels and vanish on the padded ones,
+    the gradient of the objective agrees, and so do chi^2, N and the fitted map."""
+    truth = procedural_sky(8)
+    view = ProbeView(37, 37, SphereCircle(18.5, 18.5, 16.0), None)
+    smp = ball_samples(view, parse_ball("chrome"), spp=2)
+    y = np.asarray(render_samples(truth, smp), np.float64)
+    sig = np.full_like(y, 0.02 * np.median(y))
+    rng = np.random.default_rng(3)
+    yn = y + sig * rng.standard_normal(y.shape)
+    cen = yn >= np.quantile(yn, 0.97)  # a few censored rows, as in a clipped photo
+    yn = np.where(cen, np.quantile(yn, 0.97), yn)
+    data = F.ProbeData(smp, jnp.asarray(yn, jnp.float32), jnp.asarray(sig, jnp.float32), jnp.asarray(cen))
+    prob = F.make_problem(data, 8)
+    pad = pad_problem(prob)
+    p = prob.op.num_pixels
+    assert pad.op.num_pixels > p and pad.op.rows.shape[0] >= prob.op.rows.shape[0]
+    cfg = SolveConfig(solver="gn", loss="l2", delta=3.0, prior="smooth", positivity=False, max_steps=10,
+                      cg_steps=100, cg_rtol=1e-3, linear="relcg", progress=False)
+    a, b = prob.args(0.1), pad.args(0.1)
+    z = jnp.asarray(rng.standard_normal((6, 8, 8, 3)), jnp.float32)
+    ra, rb = residuals(z, a, cfg), residuals(z, b, cfg)
+    np.testing.assert_allclose(np.asarray(rb[0][:p]), np.asarray(ra[0]), rtol=1e-6, atol=1e-6)
+    assert np.all(np.asarray(rb[0][p:]) == 0.0)
+    np.testing.assert_array_equal(np.asarray(rb[1]), np.asarray(ra[1]))
+
+    def obj(zz, args):
+        r = residuals(zz, args, cfg)
+        return 0.5 * (jnp.sum(r[0] ** 2) + jnp.sum(r[1] ** 2))
+
+    ga, gb = jax.grad(obj)(z, a), jax.grad(obj)(z, b)
+    np.testing.assert_allclose(np.asarray(gb), np.asarray(ga), rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(ga))))
+    z0 = jnp.zeros((6, 8, 8, 3), jnp.float32)
+    za, sa = _solve_jit(z0, a, cfg)
+    zb, sb = _solve_jit(z0, b, cfg)
+    assert float(sa.num_data) == float(sb.num_data)
+    np.testing.assert_allclose(float(sb.chi2), float(sa.chi2), rtol=1e-4)
+    xa, xb = np.asarray(a.scale * za), np.asarray(b.scale * zb)
+    np.testing.assert_allclose(xb, xa, rtol=1e-4, atol=1e-4 * float(np.max(np.abs(xa))))

@@ -215,6 +215,47 @@ def make_problem(data: ProbeData, size: int, interpolation: str = "bilinear") ->
     return Problem(op, data.value, data.sigma, data.censored, h_data, scale)
 
 
+def bucket_size(n: int, steps_per_octave: int = 4) -> int:
+    """The smallest ``ceil(2^(k / steps_per_octave))`` that is ``>= n`` (``n >= 1``): sizes
+    that differ by less than a step share one bucket."""
+    n = max(int(n), 1)
+    k = int(np.ceil(steps_per_octave * np.log2(n)))
+    while int(np.ceil(2.0 ** (k / steps_per_octave))) < n:  # guard log2's rounding
+        k += 1
+    while k > 0 and int(np.ceil(2.0 ** ((k - 1) / steps_per_octave))) >= n:
+        k -= 1
+    return int(np.ceil(2.0 ** (k / steps_per_octave)))
+
+
+def pad_problem(prob: Problem, steps_per_octave: int = 4) -> Problem:
+    """``prob`` with its pixels and operator entries padded to :func:`bucket_size`, so that
+    photos whose balls differ by a few pixels share the compiled solve (a fresh process
+    loads it from the persistent cache instead of compiling it anew).
+
+    A padded pixel has no operator entries, value 0, sigma 1 and is censored: its one-sided
+    residual ``min(A x - y, 0) / sigma`` is 0 for every map, so it adds nothing to the
+    objective, its Jacobian or ``chi^2``, and is never counted as a datum. Padded entries
+    have weight 0 and sit on the last (padded) row, so the rows stay sorted. ``h_data`` and
+    ``map_scale`` are unchanged (the padding adds nothing to either).
+    """
+    op = prob.op
+    p, nnz = op.num_pixels, int(op.rows.shape[0])
+    p_pad, nnz_pad = bucket_size(p + 1, steps_per_octave), bucket_size(nnz, steps_per_octave)
+    extra_p, extra_e = p_pad - p, nnz_pad - nnz
+    rows = np.concatenate([np.asarray(op.rows), np.full(extra_e, p_pad - 1, np.int32)])
+    cols = np.concatenate([np.asarray(op.cols), np.zeros(extra_e, np.int32)])
+    vals = np.concatenate([np.asarray(op.vals), np.zeros((extra_e, 3), np.float32)])
+    chans = prob.value.shape[-1]
+
+    def rows_of(a, fill):
+        a = np.asarray(a)
+        return jnp.asarray(np.concatenate([a, np.full((extra_p, chans), fill, a.dtype)]))
+
+    padded = ProbeOperator(jnp.asarray(rows), jnp.asarray(cols), jnp.asarray(vals), p_pad, op.size)
+    return prob._replace(op=padded, value=rows_of(prob.value, 0.0), sigma=rows_of(prob.sigma, 1.0),
+                         censored=rows_of(prob.censored, True))
+
+
 def with_sigma(prob: Problem, sigma: Float[Array, "P 3"], reflectance: Float[Array, "P K 3"]) -> Problem:
     """``prob`` with the rows' noise replaced (the operator kept; the solver's diagonal and
     the map scale recomputed; a relative prior's edge weights kept)."""

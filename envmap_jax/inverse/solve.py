@@ -37,6 +37,7 @@ from .problem import (
     linearize_problem,
     make_problem,
     map_from_z,
+    pad_problem,
     residuals,
     z_from_x,
 )
@@ -201,8 +202,12 @@ def fit_map(
     if guard_rows is not None:
         value, sigma = np.asarray(prob.value, np.float64), np.asarray(prob.sigma, np.float64)
 
+    # The solves run on the problem padded to a size bucket (pad_problem: the same
+    # objective), so a photo a few pixels larger reuses the compiled program.
+    padded = [pad_problem(prob)]
+
     def run(lam, x_start, c=cfg_linear):
-        args = prob.args(lam)
+        args = padded[0].args(lam)
         # "relative" and "smooth" differ only in the edge weights (data, not structure):
         # one compiled program serves both.
         key = c._replace(prior="smooth") if c.prior == "relative" else c
@@ -237,6 +242,7 @@ def fit_map(
         x_init, _ = run(float(lam0), x_init, cfg_linear._replace(loss="l2", prior="smooth"))
     if cfg.prior == "relative":
         prob = prob.with_relative_prior(x_init)
+        padded[0] = padded[0]._replace(edge_w=prob.edge_w)
     rule = "given"
     gcv = None
     if isinstance(prior_weight, str):
