@@ -14,7 +14,13 @@ projections are timed when importable (neither is installed here).
 Targets: order-2 projection of a 6 x 128^2 map plus evaluation at 6 x 32^2 normals in
 <= 1 ms; exact 6 x 64^2 -> 6 x 32^2 in <= 2 s with peak memory < 2 GB.
 
-Usage: ``python scripts/bench_irradiance.py [--maps N] [--quick] [--out results/]``.
+``--protocol``: the set-up of issue 13's diffuse target instead: every map area-averaged
+to 128 x 256 (and the procedural sky with suns of 1e5 and 3e5), 3000 Fibonacci normals,
+``auto``'s structure chosen outside jit and its fit + evaluation jitted with the map as
+the argument, beside order-2 SH jitted the same way. Target: <= 0.5 % mean, <= 2 % max
+error at <= 3x the time of order-2 SH. Writes bench_irradiance_protocol.json.
+
+Usage: ``python scripts/bench_irradiance.py [--maps N] [--quick] [--protocol] [--out results/]``.
 Writes bench_irradiance.json and bench_irradiance.png and prints a markdown table.
 """
 
@@ -169,6 +175,57 @@ def targets():
     return out
 
 
+def bench_protocol(out: Path, repeats: int = 15) -> list:
+    """Issue 13's diffuse set-up (module doc, ``--protocol``)."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    import sun_scenes as ss
+
+    import envmap_jax.maps.procedural as pr
+    from envmap_jax.maps.sphere import fibonacci_sphere
+
+    normals_np = np.asarray(fibonacci_sphere(3000), np.float64)
+    nj = jnp.asarray(normals_np, jnp.float32)
+    maps = {p.stem: ss.area_average(read_hdr(p).astype(np.float64), 128) for p in sorted(DATA.glob("*.hdr"))}
+    for sun in (1e5, 3e5):
+        sky = pr.default_sky(sun_radiance=sun, sun_elevation_deg=20.0, sun_azimuth_deg=40.0)
+        maps[f"procedural_sun_{sun:.0e}"] = np.asarray(pr.procedural_sky(128, "latlong", sky=sky).image, np.float64)
+    rows = []
+    print("| map | auto chose | lights | order-2 SH (ms) | auto (ms) | ratio | auto mean / max err (%) | SH2 mean / max err (%) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name, img in maps.items():
+        ref = reference_latlong(img, normals_np, factor=1, keep=0)
+        image = jnp.asarray(img, jnp.float32)
+        sh2 = jax.jit(lambda im: lt.sh_irradiance(lt.sh_project(LatLong(im), 2), nj))
+        e2, t2, _ = timed(sh2, image, repeats=repeats)
+        t0 = time.perf_counter()
+        model = lt.irradiance_auto(LatLong(image), num_normals=normals_np.shape[0])
+        choice_s = time.perf_counter() - t0
+        d = model.describe()
+        fn = jax.jit(lambda im: lt.fit_irradiance_model(LatLong(im), d["num_texel_lights"], max(d["order"], 0), None,
+                                                         d["grid_face_size"], clusters=model.clusters)(nj))
+        ea, ta, _ = timed(fn, image, repeats=repeats)
+        (m2, x2), (ma, xa) = errors(e2, ref), errors(ea, ref)
+        chose = (f"{d['family']} K={d['num_texel_lights']} " + (f"grid {d['grid_face_size']}" if d["grid_face_size"]
+                                                                 else f"L={d['order']}"))
+        row = {"map": name, "family": d["family"], "num_texel_lights": d["num_texel_lights"], "order": d["order"],
+               "grid_face_size": d["grid_face_size"], "num_lights": int(model.num_lights), "sh2_s": t2, "auto_s": ta,
+               "time_ratio_vs_sh2": ta / t2, "err_mean": ma, "err_max": xa, "sh2_err_mean": m2, "sh2_err_max": x2,
+               "cost_model_ratio": d["cost_ratio_vs_sh2"], "status": d["status"], "choice_s": choice_s}
+        rows.append(row)
+        print(f"| {name} | {chose} | {model.num_lights} | {t2 * 1e3:.3f} | {ta * 1e3:.3f} | {ta / t2:.2f} | "
+              f"{ma * 100:.3f} / {xa * 100:.2f} | {m2 * 100:.2f} / {x2 * 100:.1f} |", flush=True)
+    met = [r for r in rows if r["err_mean"] <= 0.005 and r["err_max"] <= 0.02 and r["time_ratio_vs_sh2"] <= 3.0]
+    print(f"\naccuracy met on {sum(r['err_mean'] <= 0.005 and r['err_max'] <= 0.02 for r in rows)} of {len(rows)}; "
+          f"accuracy and <= 3x order-2 SH on {len(met)} of {len(rows)}; time ratio "
+          f"{min(r['time_ratio_vs_sh2'] for r in rows):.2f}-{max(r['time_ratio_vs_sh2'] for r in rows):.2f}")
+    (out / "bench_irradiance_protocol.json").write_text(json.dumps({
+        "device": jax.devices()[0].device_kind, "jax": jax.__version__, "normals": "3000 Fibonacci",
+        "maps": "128 x 256 lat-long (area-averaged)", "error_definition": "|E - E_ref| / max(E_ref, 0.01 mean E_ref), "
+        "E_ref the float64 sum over every texel", "targets": {"err_mean": 0.005, "err_max": 0.02, "time_ratio_vs_sh2": 3.0},
+        "rows": rows}, indent=2))
+    return rows
+
+
 def plot(rows, path):
     import matplotlib
 
@@ -200,10 +257,14 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--maps", type=int, default=10)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--protocol", action="store_true", help="issue 13's diffuse set-up only (module doc)")
     ap.add_argument("--out", default=str(ROOT / "results"))
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.protocol:
+        bench_protocol(out)
+        return
     normals_np = cm.texel_grid64(16).reshape(-1, 3)
     print("| map | method | detail | time (ms) | compile (s) | mean err (%) | max err (%) |")
     print("|---|---|---|---|---|---|---|")
