@@ -130,7 +130,8 @@ def test_core_clusters_return_the_glow_to_the_residual_and_keep_energy():
     env = _glow_sky()
     clusters = find_light_clusters(env)
     core = core_clusters(env, clusters, 1e-3)
-    n_all, n_core = int(clusters.texels.shape[0]), int(core.texels.shape[0])
+    n_core = int(core.texels.shape[0])
+    assert n_core < int(clusters.texels.shape[0])  # the glow's texels left
     before = np.bincount(np.asarray(clusters.labels), minlength=clusters.num_lights)
     after = np.bincount(np.asarray(core.labels), minlength=clusters.num_lights)
     # The sun (the most powerful light, label 0) keeps its own texel or two (measured 1 of 49);
@@ -171,10 +172,10 @@ def test_many_lights_are_shaded_in_chunks_exactly():
     n = jnp.asarray(n / np.linalg.norm(n, axis=-1, keepdims=True), jnp.float32)
     v = jnp.asarray(np.tile([0.0, 0.0, 1.0], (40, 1)), jnp.float32)
     one = lambda c: jnp.ones(c.shape + (3,), c.dtype)
-    got = np.asarray(shade_lights_ggx(lights, n, v, 0.3, one, 1), np.float64)
-    ref = sum(np.asarray(shade_lights_ggx(Lights(lights.directions[i:i + 1], lights.intensities[i:i + 1],
-                                                 lights.angular_radius[i:i + 1]), n, v, 0.3, one, 1), np.float64)
-              for i in range(j))
+    shade = jax.jit(lambda ls: shade_lights_ggx(ls, n, v, 0.3, one, 1))  # one compile per light count
+    got = np.asarray(shade(lights), np.float64)
+    ref = sum(np.asarray(shade(Lights(lights.directions[i:i + 1], lights.intensities[i:i + 1],
+                                      lights.angular_radius[i:i + 1])), np.float64) for i in range(j))
     np.testing.assert_allclose(got, ref, rtol=2e-5, atol=1e-7 * float(np.max(ref)))
 
 

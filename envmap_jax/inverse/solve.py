@@ -273,7 +273,6 @@ def fit_map(
                 floor_misfit = rec_lo["chi2"] / num
                 if rec_lo["finite"] and rec_lo["chi2"] < num:
                     target_excess, guard_fixed = float(num - rec_lo["chi2"]), True
-                    tf = 1.0
             elif target_excess is not None:
                 # The floor solved exactly under this noise: the target sits target_excess above it.
                 x_lo, rec_lo = run(lam_range[0], x_init)

@@ -231,8 +231,10 @@ def _cube_base_size(env) -> int:
 
 
 def residual_sample_count(roughness: float) -> int:
-    """Filtered importance samples per shading point for the residual: 16 below r = 0.2
-    (the lobe is narrow, samples agree), 64 above."""
+    """Filtered importance samples per shading point for the residual: 64 at every
+    roughness (the error falls about as 1 / samples; pass ``samples=256`` to
+    :func:`prefilter_split` where the residual holds a sun's glow under a narrow lobe,
+    at four times the shading cost)."""
     return 64
 
 
