@@ -29,9 +29,9 @@ from envmap_jax.render.render import render  # noqa: E402
 
 CI_CASES = [("procedural", "behind", 0.6), ("rooitou", "front", 0.3)]
 GRID = [(s, p, r) for s in ("procedural", "rooitou") for p in ss.SUN_PLACES for r in (0.1, 0.3, 0.6)]
-# Measured on the grid (mean / p99): procedural 0.32-0.68 % / 1.6-4.6 %; rooitou 0.35-0.82 % /
-# 1.2-6.2 % (worst: rooitou sun in front, r = 0.1, 0.81 % / 6.2 %).
-RESIDUAL_SAMPLES = 256
+# The residual's samples are the default's (residual_sample_count: 256 / 128 / 64 at r = 0.1 /
+# 0.3 / 0.6). Measured on the grid at those counts (mean / p99): worst rooitou, sun behind,
+# r = 0.3 (1.16 % / 9.86 %); at r = 0.1 (256) 0.66-0.85 % / 4.96-6.53 % on rooitou.
 
 
 def _check(scene, place, roughness):
@@ -40,7 +40,7 @@ def _check(scene, place, roughness):
         pytest.skip("real test data not available: ../shared/data/envmaps/polyhaven_1k/rooitou_park_1k.hdr")
     ref = ss.mitsuba_reference(env_np, roughness)
     env = LatLong(jnp.asarray(env_np, jnp.float32))
-    pre = prefilter_split(env, roughness, samples=RESIDUAL_SAMPLES)
+    pre = prefilter_split(env, roughness)
     img = render(env, "sphere", f"ggx:{roughness}", cam.look_at(mt.EYE, mt.TARGET, mt.UP, mt.FOV), 64, 64, 4,
                  prefiltered=pre)
     mean, p99 = ss.sphere_errors(img, ref, mt._sphere_interior(64, 64))

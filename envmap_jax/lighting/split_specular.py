@@ -231,11 +231,16 @@ def _cube_base_size(env) -> int:
 
 
 def residual_sample_count(roughness: float) -> int:
-    """Filtered importance samples per shading point for the residual: 64 at every
-    roughness (the error falls about as 1 / samples; pass ``samples=256`` to
-    :func:`prefilter_split` where the residual holds a sun's glow under a narrow lobe,
-    at four times the shading cost)."""
-    return 64
+    """Filtered importance samples per shading point for the residual: 256 below
+    perceptual roughness 0.2, 128 below 0.5, 64 above.
+
+    The error falls about as 1 / samples, and a narrow lobe needs more of them where the
+    residual keeps a sun's glow: these are the fewest of (64, 128, 256) that keep a 64^2
+    sphere within 2 % mean and 10 % 99th-percentile error of Mitsuba 3 under a real sun
+    (tests/test_render_sun.py; measured at r = 0.1, 0.3, 0.45 and 0.6, the bounds between).
+    The shading cost is proportional: pass ``samples=`` to trade error for time."""
+    r = float(roughness)
+    return 256 if r < 0.2 else (128 if r < 0.5 else 64)
 
 
 @eqx.filter_jit
