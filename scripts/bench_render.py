@@ -11,10 +11,11 @@ Sun section (``--sun``; issue 13): glossy 64^2 spheres under maps with a sun
 (tests/sun_scenes.py: procedural 1e5 sun and rooitou_park, sun in front / beside / behind,
 roughness 0.1 / 0.3 / 0.6) against cached Mitsuba references (4096 spp x 2): error (mean,
 p99 on the sphere) and time of the lights + residual fast path (residual by filtered
-importance sampling with 64 and 256 samples, or by the split sum), the previous split-sum
-path, the reference path (512 samples) and Mitsuba itself at increasing spp (equal error);
-the first ``render`` in a fresh process from the 1k rooitou map (prefiltering and
-compilation included), and a 512^2 frame once prepared.
+importance sampling with the default samples, residual_sample_count, and with 64 and 256,
+or by the split sum), the previous split-sum path, the reference path (512 samples) and
+Mitsuba itself at increasing spp (equal error); the first ``render`` in a fresh process
+from the 1k rooitou map (prefiltering and compilation included), and a 512^2 frame once
+prepared.
 
 Writes results/bench_render.json and results/bench_render.png and prints a table.
 Usage: .venv/bin/python scripts/bench_render.py [--quick] [--sun]
@@ -192,6 +193,7 @@ def bench_sun(quick: bool = False, out: str | None = None):
         env = LatLong(jnp.asarray(env_np, jnp.float32))
         row = {"scene": scene, "sun": place, "roughness": r}
         variants = {
+            "split_default": dict(residual="fis"),  # residual_sample_count(r) samples
             "split_fis64": dict(residual="fis", samples=64),
             "split_fis256": dict(residual="fis", samples=256),
             "split_splitsum": dict(residual="split_sum"),
@@ -203,7 +205,7 @@ def bench_sun(quick: bool = False, out: str | None = None):
             t_pre = time.perf_counter() - t0
             t, img = _timed(lambda: render(env, "sphere", f"ggx:{r}", camera, 64, 64, 4, prefiltered=pre), repeats=1)
             row[name] = dict(zip(("mean", "p99"), ss.sphere_errors(img, ref, mask)), prepare_s=t_pre, render_s=t,
-                             lights=pre.describe()["num_lights"])
+                             lights=pre.describe()["num_lights"], samples=pre.num_samples)
         t0 = time.perf_counter()
         old = sh.prefilter_for_split_sum(env)
         jax.block_until_ready(old)
@@ -269,13 +271,15 @@ def bench_sun(quick: bool = False, out: str | None = None):
 
 
 def _sun_table(rows):
-    print("| scene | sun | r | fast FIS64 mean/p99 | fast FIS256 | split-sum residual | old split-sum | reference 512 |"
-          " Mitsuba 16/64/256/1024 spp mean |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| scene | sun | r | fast, default samples: mean/p99 (samples, render s) | fast FIS64 mean/p99 | fast FIS256 |"
+          " split-sum residual | old split-sum | reference 512 | Mitsuba 16/64/256/1024 spp mean |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         f = lambda d: f"{100 * d['mean']:.2f}/{100 * d['p99']:.1f}%"
         mi = "/".join(f"{100 * m['mean']:.2f}" for m in r["mitsuba"])
-        print(f"| {r['scene']} | {r['sun']} | {r['roughness']} | {f(r['split_fis64'])} | {f(r['split_fis256'])} | "
+        dflt = r["split_default"]
+        print(f"| {r['scene']} | {r['sun']} | {r['roughness']} | {f(dflt)} ({dflt['samples']}, {dflt['render_s']:.2f} s) | "
+              f"{f(r['split_fis64'])} | {f(r['split_fis256'])} | "
               f"{f(r['split_splitsum'])} | {f(r['old_split_sum'])} | {f(r['reference_512'])} | {mi} |")
 
 
