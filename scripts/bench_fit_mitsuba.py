@@ -46,6 +46,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -104,17 +105,20 @@ def time_cli(pixels: np.ndarray, ldr: bool, sphere, fov: float, ball: str, rel) 
     if sphere != "auto":
         args += ["--sphere", ",".join(f"{v:.4f}" for v in sphere)]
     out = {}
-    for label in ("first_s", "cached_s"):
-        outp = os.path.join(work, f"{label}.exr")
-        rep = os.path.join(work, f"{label}.json")
-        t0 = time.perf_counter()
-        r = subprocess.run(args + ["--out", outp, "--report", rep], env=env, capture_output=True, text=True)
-        out[label] = time.perf_counter() - t0
-        if r.returncode != 0:
-            out["error"] = f"exit {r.returncode}: {r.stderr.strip()[-300:]}"
-            break
-        with open(rep) as fh:
-            out[label.replace("_s", "_face")] = json.load(fh)["face"]["size"]
+    try:
+        for label in ("first_s", "cached_s"):
+            outp = os.path.join(work, f"{label}.exr")
+            rep = os.path.join(work, f"{label}.json")
+            t0 = time.perf_counter()
+            r = subprocess.run(args + ["--out", outp, "--report", rep], env=env, capture_output=True, text=True)
+            out[label] = time.perf_counter() - t0
+            if r.returncode != 0:
+                out["error"] = f"exit {r.returncode}: {r.stderr.strip()[-300:]}"
+                break
+            with open(rep) as fh:
+                out[label.replace("_s", "_face")] = json.load(fh)["face"]["size"]
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
     return out
 
 
