@@ -346,29 +346,27 @@ def test_a_failing_run_leaves_no_outputs(capsys, sky, photo, tmp_path, monkeypat
         rc, _, err = cli(capsys, *args)
         assert rc == 2 and "missing" in err[0], err
         assert leftovers(tmp_path, [sky, photo]) == [], args
-    import envmap_jax.lighting.sh_export as sh_export
+    import envmap_jax.cli._commands as commands  # the JSON writer where the command looks it up
 
     def broken(report):
         raise ValueError("the JSON could not be made")
 
-    monkeypatch.setattr(sh_export, "to_json", broken)
+    monkeypatch.setattr(commands, "to_json", broken)
     rc, _, err = cli(capsys, "irradiance", sky, "irr.exr", "--method", "sh", "--size", 4, "--sh-json", "sh.json")
     assert rc == 2 and "could not be made" in err[0], err
     assert leftovers(tmp_path, [sky, photo]) == []  # irr.exr was written to a temporary and removed
 
 
 def test_fit_and_render_check_outputs_before_the_work(capsys, sky, photo, tmp_path, monkeypatch):
-    import importlib
-
-    import envmap_jax.inverse as inverse
-
-    render_mod = importlib.import_module("envmap_jax.render.render")  # the package's `render` is a function
+    import envmap_jax.cli._commands as commands
+    import envmap_jax.cli._fit as fit_cmd
 
     def no_work(*a, **k):
         raise AssertionError("the work started before the outputs were checked")
 
-    monkeypatch.setattr(inverse, "fit_probe", no_work)
-    monkeypatch.setattr(render_mod, "render_to_file", no_work)
+    # Where the commands look the work up (bound at their import).
+    monkeypatch.setattr(fit_cmd, "fit_probe", no_work)
+    monkeypatch.setattr(commands, "render_to_file", no_work)
     for args in [["fit", photo, "--out", tmp_path / "nodir" / "env.exr"],
                  ["fit", photo, "--out", tmp_path / "env.txt"],
                  ["render", sky, tmp_path / "nodir" / "r.exr", "--object", "sphere", "--material", "mirror"],

@@ -2,9 +2,9 @@
 
 Layering rules (the project's): no import cycle between modules; no ``from .x import _y``
 of a private name across modules; no import of ``envmap_jax`` inside a function (an
-import placed there hides a cycle), except in ``cli/``, which imports lazily for its
-start-up time. Optional heavy third-party packages may still be imported inside
-functions: only imports of the package itself are checked.
+import placed there hides a cycle), ``cli/`` included (``envmap_jax/__init__`` imports every
+stage, so a lazy import there saved no start-up time). Optional heavy third-party packages
+may still be imported inside functions: only imports of the package itself are checked.
 """
 
 from __future__ import annotations
@@ -191,13 +191,13 @@ def test_no_private_module_attributes_across_modules():
     assert not bad, "private names used across modules:\n" + "\n".join(bad)
 
 
-@pytest.mark.parametrize("stage", ["maps", "lighting", "render", "inverse", "testing", "root"])
+@pytest.mark.parametrize("stage", ["maps", "lighting", "render", "inverse", "testing", "cli", "root"])
 def test_no_package_imports_inside_functions(stage):
     bad = []
     for m, imps in IMPORTS.items():
         parts = m.split(".")
         where = parts[1] if len(parts) > 2 or (len(parts) == 2 and _is_package(m)) else "root"
-        if where != stage or where == "cli":
+        if where != stage:
             continue
         for imp in imps:
             if imp.in_function:

@@ -9,8 +9,15 @@ from __future__ import annotations
 import json
 import os
 
+from ..demo import run_demo
 from ..errors import LayoutError
-from ..io import FACE_NAMES, read_header
+from ..inverse import detect_sphere
+from ..io import FACE_NAMES, envmap_info, handle_nonfinite, read_envmap, read_header, read_image, write_envmap
+from ..lighting.sh_export import irradiance_command, to_json
+from ..maps import rotate_env
+from ..maps.convert import latlong_from_convention
+from ..maps.probe_maps import Angular, MirrorBall
+from ..render.render import render_to_file
 from ._common import (
     OutputGroup,
     UsageError,
@@ -30,7 +37,6 @@ NONFINITE_HELP = "error (default) or replace: NaN -> 0, +-Inf -> the largest/sma
 
 
 def cmd_info(args) -> int:
-    from ..io import envmap_info
 
     info = envmap_info(args.file)
     if args.json:
@@ -90,14 +96,11 @@ def _read_probe(args):
     """``convert --from mirrorball|angular [--sphere CX,CY,R|auto]``: the probe map."""
     import jax.numpy as jnp
 
-    from ..io import handle_nonfinite, read_image
-    from ..maps.probe_maps import Angular, MirrorBall
 
     sphere = parse_sphere(args.sphere)
     image, _ = read_image(args.input)
     image = handle_nonfinite(image, args.nonfinite, repr(args.input))
     if sphere == "auto":
-        from ..inverse import detect_sphere
 
         c = detect_sphere(image).circle
         sphere = (float(c.cx), float(c.cy), float(c.r))
@@ -115,7 +118,6 @@ def check_convention(name: str | None, what: str) -> None:
         return
     import numpy as np
 
-    from ..maps.convert import latlong_from_convention
 
     try:
         latlong_from_convention(np.zeros((1, 2, 3), np.float32), name)
@@ -124,8 +126,6 @@ def check_convention(name: str | None, what: str) -> None:
 
 
 def cmd_convert(args) -> int:
-    from ..io import read_envmap, write_envmap
-    from ..maps import rotate_env
 
     if "{face}" in args.output and args.to != "faces":
         raise UsageError(f"an output holding '{{face}}' names six face files: use --to faces (got --to {args.to})")
@@ -177,7 +177,6 @@ def parse_image_size(text: str) -> tuple[int, int]:
 
 
 def cmd_render(args) -> int:
-    from ..render.render import render_to_file
 
     is_mesh = args.object != "sphere"
     if "{face}" in args.output:
@@ -212,8 +211,6 @@ def cmd_render(args) -> int:
 
 
 def cmd_irradiance(args) -> int:
-    from ..io import read_envmap, write_envmap
-    from ..lighting.sh_export import irradiance_command, to_json
 
     group = OutputGroup([args.env], [args.output], texts=[args.sh_json])
     if args.order is not None:
@@ -239,7 +236,6 @@ def cmd_irradiance(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from ..demo import run_demo
 
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         raise UsageError(f"--out {args.out!r} is a file, not a folder")

@@ -8,6 +8,10 @@ import math
 import os
 
 from ..errors import PhotoError
+from ..inverse import FitConfig, fit_probe
+from ..io import write_envmap, write_image
+from ..maps.convert import rotate_env
+from ..maps.sphere import rotation_matrix
 from ._batch import plan_batch, run_batch, summary_table
 from ._common import OutputGroup, UsageError, check_memory, estimate_fit_bytes, finite_float, finite_floats, floats
 
@@ -94,7 +98,6 @@ def _positive_floats(text: str, what: str) -> tuple[float, ...]:
 def fit_config_from_args(args):
     """The :class:`~envmap_jax.inverse.FitConfig` the flags describe (UsageError for a
     value that cannot be one)."""
-    from ..inverse import FitConfig
 
     if args.size == "auto":
         size = "auto"
@@ -181,10 +184,6 @@ def _fit_job(args, photo_paths: list[str], out: str, report_path: str | None, *,
     photos = photo_paths[0] if len(photo_paths) == 1 else list(photo_paths)
     enable_compile_cache()
 
-    from ..inverse import fit_probe
-    from ..io import write_envmap, write_image
-    from ..maps.convert import rotate_env
-    from ..maps.sphere import rotation_matrix
 
     result = fit_probe(photos, config, sphere=sphere, fov=args.fov, exposure_times=exposure_times, views=args.views,
                        rotations=rotations, grey_ball=grey_ball)
