@@ -68,7 +68,7 @@ def run_optx(prob, err, solver, linear, steps_list, lam=1e-6, cg_steps=100):
     """Time (after compilation) and error after k outer steps, for k in steps_list."""
     cfg = P.SolveConfig(solver=solver, loss="l2", positivity=False, linear=linear, cg_steps=cg_steps)
     args = prob.args(lam)
-    z0 = P.z_from_x(jnp.full((6, prob.size, prob.size, 3), prob.map_scale), args, False)
+    z0 = P.z_from_x(jnp.full((6, prob.size, prob.size, 3), prob.map_scale), args, cfg)
     traj, compile_s = [], None
     for k in steps_list:
         c = cfg._replace(max_steps=k)
@@ -90,7 +90,7 @@ def run_optx(prob, err, solver, linear, steps_list, lam=1e-6, cg_steps=100):
 def run_first_order(prob, err, kind, iters, lr=None, lam=1e-6, every=10):
     cfg = P.SolveConfig(loss="l2", positivity=False)
     args = prob.args(lam)
-    z0 = P.z_from_x(jnp.full((6, prob.size, prob.size, 3), prob.map_scale), args, False)
+    z0 = P.z_from_x(jnp.full((6, prob.size, prob.size, 3), prob.map_scale), args, cfg)
     loss = lambda z: S._loss(z, args, cfg)  # noqa: E731
     traj = []
     if kind == "adam":

@@ -375,3 +375,42 @@ def test_fit_compile_cache_in_the_user_cache_folder(tmp_path, monkeypatch):
     finally:
         jax.config.update("jax_compilation_cache_dir", saved[0])
         jax.config.update("jax_persistent_cache_min_compile_time_secs", saved[1])
+
+
+def test_face_search_starts_at_the_two_finest_levels_and_steps_down_while_the_finer_does_not_pay():
+    """choose_face's walk (GCV with a 10 % gain per level): a photo with detail at every
+    scale (the analytic sky's sun) keeps the cap after two levels, without the coarsest;
+    a map that a face-16 cube holds exactly (bilinear lookups of it) steps down to 16,
+    and a constant map to the coarsest level searched. The photos: a 128^2 chrome ball
+    (cap 32 at one ball pixel per texel), 1 % noise, rendered by the fit's own operator
+    for the last two, and from the float64 analytic sky for the first."""
+    from helpers import orthographic_probe_photo
+    from envmap_jax.inverse.photo import photo_from_array
+    from envmap_jax.maps.cubemap import CubeMap
+    from envmap_jax.maps.procedural import default_sky
+
+    w, circle = 128, SphereCircle(64.0, 64.0, 60.0)
+    view = ProbeView(w, w, circle, None)
+    smp = ball_samples(view, parse_ball("chrome"), spp=4)
+
+    def operator_photo(truth):
+        y = np.asarray(render_samples(truth, smp), np.float64)
+        img = np.full((w * w, 3), 0.05)
+        img[np.asarray(smp.pixel)] = y
+        sigma = 0.01 * float(np.median(y))
+        img = img.reshape(w, w, 3) + sigma * np.random.default_rng(0).standard_normal((w, w, 3))
+        return photo_from_array(img.astype(np.float32), hdr=True, noise=sigma)
+
+    photos = {
+        "sun": orthographic_probe_photo(default_sky(), w, w, tuple(circle), noise=0.01, supersample=2),
+        "face16": operator_photo(procedural_sky(16, sky=default_sky(sun_radiance=0.0))),
+        "constant": operator_photo(CubeMap(jnp.ones((6, 8, 8, 3), jnp.float32))),
+    }
+    found = {}
+    for name, photo in photos.items():
+        face = F.fit_probe(photo, sphere=tuple(circle), uncertainty=False).report.face
+        found[name] = (face.size, [lv.size for lv in face.levels], face.rule)
+    print(found)
+    assert found["sun"][:2] == (32, [16, 32]) and "finest allowed" in found["sun"][2]
+    assert found["face16"][:2] == (16, [16, 32, 8]) and "next finer face lowers GCV by less" in found["face16"][2]
+    assert found["constant"][:2] == (8, [16, 32, 8]) and "coarsest searched" in found["constant"][2]

@@ -162,7 +162,7 @@ def test_fit_mitsuba_ldr_photo_auto_detection():
 @pytest.mark.slow
 def test_fit_mitsuba_defaults_choose_face_and_prior_weight_from_the_data():
     """A Mitsuba-rendered mirror ball (128^2 photo of potsdamer_platz, outline given),
-    every choice left to fit_probe's defaults: the face coarse to fine by GCV (the old
+    every choice left to fit_probe's defaults: the face by GCV (the old
     fixed rule of 8 pixels per texel gave face 8). Scored at the face chosen, over the
     texels the photo determines, against the map rasterised there. A prior weight left at
     the search's floor is reported as a warning."""
@@ -181,6 +181,8 @@ def test_fit_mitsuba_defaults_choose_face_and_prior_weight_from_the_data():
     obs = E.observed_texels(np.asarray(fit.uncertainty.faces), est)
     rel = np.median(np.abs(est - ref)[obs] / np.maximum(ref[obs], 1e-6))
     print(VARIANT, "face", fit.map.size, "levels", rep.face.levels, "prior weight", rep.prior_weight, "median", rel)
-    assert [lv.size for lv in rep.face.levels][-1] >= fit.map.size >= 16  # measured: levels 8, 16, 32 -> 32
+    # Measured: levels 16, 32 -> 32 (the two finest first; 32 pays, so 8 is not tried).
+    assert max(lv.size for lv in rep.face.levels) >= fit.map.size >= 16
+    assert fit.map.size in [lv.size for lv in rep.face.levels]
     assert rel < 0.05  # measured 0.032 at the floor weight (0.0135 with prior_weight="model_error")
     assert rep.prior_weight.at_floor == any("lower bound" in w for w in rep.warnings)

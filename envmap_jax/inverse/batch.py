@@ -21,7 +21,7 @@ prior weight by the discrepancy principle), so two photos rarely run the same pr
 3. One choice per group (reported in :class:`GroupFit`): the face size and the prior
    weight are chosen on ``choose_from`` representatives (evenly spaced over the group,
    first and last included) with the per-photo rules -- the face by
-   :func:`~.pipeline.choose_face` (GCV coarse to fine, or ``config.size``), the weight by
+   :func:`~.pipeline.choose_face` (GCV over the face sizes, or ``config.size``), the weight by
    :func:`~.solve.fit_map`'s rule ``config.prior_weight`` at that face -- and the group
    takes the lower median face and the geometric median weight
    (``exp(median(log lam_i))``). A number given for either is used as is.
@@ -213,7 +213,7 @@ def _stage(x_start, args: SolveArgs, cfg: SolveConfig):
     """One optimistix solve from map ``x_start`` (as :func:`~.solve.fit_map`'s ``run``):
     the map reached, its Gauss-Newton steps and whether the solve succeeded."""
     fn = lambda z, a: residuals(z, a, cfg)  # noqa: E731
-    z0 = z_from_x(x_start, args, cfg.positivity)
+    z0 = z_from_x(x_start, args, cfg)
     sol = optx.least_squares(fn, least_squares_solver(solver_spec(cfg)), z0, args, max_steps=cfg.max_steps, throw=False)
     return map_from_z(sol.value, args, cfg), sol.stats["num_steps"], sol.result == optx.RESULTS.successful
 

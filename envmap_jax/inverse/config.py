@@ -51,8 +51,8 @@ class FitConfig:
       ``"fit"`` (:func:`~.roughness.fit_roughness`).
     * ``model``: ``"cube"`` (texels) or ``"sh"`` (SH plus spherical-Gaussian lights,
       :mod:`.parametric`); ``sh_order``, ``num_lights``: ``"auto"`` (BIC) or integers.
-    * ``size``: the cube face, or ``"auto"``: coarse to fine over ``face_sizes`` until the
-      criterion stops improving (``face_criterion``: ``"gcv"``, see
+    * ``size``: the cube face, or ``"auto"``: the finest of ``face_sizes`` that still
+      improves the criterion over the next coarser (``face_criterion``: ``"gcv"``, see
       :func:`~.pipeline.choose_face`; ``"cap"``: the largest allowed face), capped by the
       pixels (at least ``min_pixels_per_texel`` ball pixels per texel) and a glossy ball's
       lobe bandwidth. A rough ball's photo is reduced to ``pixels_per_texel`` pixels per

@@ -6,19 +6,21 @@ texel model, the face size from the data) -> the data (values, noise, censoring)
 (the prior weight chosen) -> uncertainty -> report (:class:`~.report.FitReport`). Several
 views go through :func:`~.multiview.fit_views` between the same first and last stages.
 
-Face size (:func:`choose_face`). Coarse to fine over the last three of
-``FitConfig.face_sizes`` up to the largest face the data allow (at least ``min_pixels_per_texel`` ball pixels per texel, and
-for a rough ball at most what its lobe passes, :func:`~.resolution.glossy_face_size`):
-each level's least-smoothed map warm-starts the next, and its misfit is scored by
-generalised cross-validation against one noise model (the finest level's),
+Face size (:func:`choose_face`). Over the last three of ``FitConfig.face_sizes`` up to
+the largest face the data allow (at least ``min_pixels_per_texel`` ball pixels per texel,
+and for a rough ball at most what its lobe passes, :func:`~.resolution.glossy_face_size`),
+each level's least-smoothed map is scored by generalised cross-validation against one
+noise model (the finest level's),
 
     GCV(S) = N chi^2(S) / (N - dof(S))^2,     dof(S) = the texel channels the pixels see,
 
 (the effective number of parameters of a least-smoothed fit, where every observed texel
 is fitted). GCV falls while a finer face explains more of the photo than it adds freedom,
-and rises once the extra texels only fit noise; the search stops at the first level that
-does not lower it by ``_FACE_MIN_GAIN`` and keeps the one before. The levels are in the
-report.
+and rises once the extra texels only fit noise. A finer face is kept only where it lowers
+GCV by at least ``_FACE_MIN_GAIN`` against the next coarser one. The search starts at
+the two finest levels (the coarser's map warm-starts the finer) and steps down while
+the finer of a pair does not pay, so a photo sharp enough for the finest face costs two
+levels, not three. The levels are in the report.
 """
 
 from __future__ import annotations
@@ -233,8 +235,8 @@ def face_cap(ball: Ball, num_pixels: int, config: FitConfig) -> tuple[int, str]:
     return int(cap), rule
 
 
-# The coarse-to-fine search stops at the first level that lowers GCV by less than this
-# fraction (a finer face costs a compilation and a larger solve).
+# A finer face is kept only where it lowers GCV by at least this fraction against the
+# next coarser (a finer face costs a compilation and a larger solve).
 _FACE_MIN_GAIN = 0.1
 _FACE_LEVELS = 3
 
@@ -280,7 +282,8 @@ def _level(work, view, ball, config, margin, interpolation, size):
 
 def choose_face(work: Photo, view: ProbeView, ball: Ball, config: FitConfig, margin: float, interpolation: str,
                 num_pixels: int) -> FaceSearch:
-    """The face size: given (``config.size``), or coarse to fine with GCV (module doc)."""
+    """The face size: given (``config.size``), or by GCV from the two finest levels down
+    (module doc)."""
     cap, cap_rule = face_cap(ball, num_pixels, config)
     if config.size != "auto":
         size = int(config.size)
@@ -300,29 +303,48 @@ def choose_face(work: Photo, view: ProbeView, ball: Ball, config: FitConfig, mar
     active = ~np.asarray(ref.censored)
     n = int(active.sum())
     lam = 10.0 * float(config.prior_range[0])  # the least-smoothed fit (as fit_map's first)
-    levels, best, x = [], None, None
-    for size in sizes:
+    levels, scored = [], {}
+
+    def score(size, x_coarse):
         t0 = time.perf_counter()
         smp, data, prob = _level(work, view, ball, config, margin, interpolation, size)
-        x0 = None if x is None else CubeMap(jnp.asarray(_upsample(x, size), jnp.float32))
+        x0 = None if x_coarse is None else CubeMap(jnp.asarray(_upsample(x_coarse, size), jnp.float32))
         fit = fit_map(prob, prior_weight=lam, loss="l2", prior="smooth", positivity=False, x0=x0,
                       solver=config.solver, raise_on_failure=False)
-        x = np.asarray(fit.cube.faces)
         m = np.asarray(apply_operator(prob.op, fit.cube.faces), np.float64)
         r = (m - y) / sig
         chi2 = float(np.sum(np.where(active | (r < 0), r * r, 0.0)))
         seen = np.zeros(6 * size * size, bool)
         seen[np.asarray(prob.op.cols)] = True
         dof = min(3.0 * float(seen.sum()), 0.99 * n)
-        gcv = n * chi2 / (n - dof) ** 2
         levels.append(FaceLevel(size, chi2 / max(n, 1), time.perf_counter() - t0))
-        if best is not None and gcv > (1.0 - _FACE_MIN_GAIN) * best[0]:
-            break
-        best = (gcv, size, smp, data, prob, fit.cube, chi2 / max(n, 1))
-    _, size, smp, data, prob, start, floor_misfit = best
-    stop = ("the largest allowed" if size == sizes[-1] else
-            f"the next face lowers GCV by less than {_FACE_MIN_GAIN:.0%}")
-    rule = (f"coarse to fine over {sizes} (cap: {cap_rule}), GCV = N chi2 / (N - dof)^2 with dof = the texel "
+        scored[size] = (n * chi2 / (n - dof) ** 2, smp, data, prob, fit.cube, chi2 / max(n, 1))
+
+    def finer_pays(k):  # sizes[k + 1] lowers GCV by at least the gain over sizes[k]
+        return scored[sizes[k + 1]][0] <= (1.0 - _FACE_MIN_GAIN) * scored[sizes[k]][0]
+
+    # From the top: the two finest levels first (the coarser warm-starts the finer), then
+    # down one level at a time while the finer of a pair does not pay. With GCV's usual
+    # shape this keeps the level the bottom-up walk keeps, one solve and one compilation
+    # fewer wherever the finest level pays (the common case for a sharp photo).
+    k = len(sizes) - 1
+    if k > 0:
+        score(sizes[k - 1], None)
+        score(sizes[k], np.asarray(scored[sizes[k - 1]][4].faces))
+        while not finer_pays(k - 1):
+            k -= 1
+            if k == 0:
+                break
+            score(sizes[k - 1], None)
+    else:
+        score(sizes[0], None)
+    size = sizes[k]
+    _, smp, data, prob, start, floor_misfit = scored[size]
+    stop = ("the finest allowed: it lowers GCV by at least " f"{_FACE_MIN_GAIN:.0%} over the next coarser"
+            if k == len(sizes) - 1 else
+            "the coarsest searched" if k == 0 else
+            f"the next finer face lowers GCV by less than {_FACE_MIN_GAIN:.0%}, and this one by more over the next coarser")
+    rule = (f"over {sizes} from the top (cap: {cap_rule}), GCV = N chi2 / (N - dof)^2 with dof = the texel "
             f"channels the pixels see, one noise model; {stop}")
     return FaceSearch(FaceChoice(size, rule, cap, tuple(levels)), prob, smp, data, start, floor_misfit)
 

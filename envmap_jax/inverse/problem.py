@@ -98,6 +98,9 @@ class SolveConfig(NamedTuple):
     rtol: float = 1e-3
     atol: float = 5e-2
     progress: bool = False
+    # traced: the positivity switch is read from SolveArgs.positive (a value, not this
+    # config's ``positivity``), so one compiled program serves both stages of a solve.
+    traced: bool = False
 
 
 class SolveArgs(eqx.Module):
@@ -110,10 +113,13 @@ class SolveArgs(eqx.Module):
     tau: Float[Array, ""]
     map_scale: Float[Array, ""]
     edge_w: Float[Array, "E 3"]  # per-edge prior weights (1: the plain quadratic prior)
+    positive: Bool[Array, ""] | None = None  # x = positive(D z)? (read under SolveConfig.traced)
 
 
 def map_from_z(z, args: SolveArgs, cfg: SolveConfig):
     v = args.scale * z
+    if cfg.traced:
+        return jnp.where(args.positive, positive(v, args.tau), v)
     return positive(v, args.tau) if cfg.positivity else v
 
 
@@ -172,10 +178,12 @@ class Problem(NamedTuple):
             return jnp.ones((12 * self.size * self.size, 3), jnp.float32)
         return self.edge_w
 
-    def args(self, lam) -> SolveArgs:
+    def args(self, lam, positive: bool | None = None) -> SolveArgs:
         """Solver arguments at prior weight ``lam``: the Jacobi scaling makes the
-        Gauss-Newton matrix's diagonal uniform (``z`` is dimensionless, ~1)."""
-        return _solve_args(self, jnp.asarray(lam, jnp.float32), edge_pair_array(self.size))
+        Gauss-Newton matrix's diagonal uniform (``z`` is dimensionless, ~1). ``positive``:
+        the positivity switch as a value (for :class:`SolveConfig` ``traced``), or None."""
+        pos = None if positive is None else jnp.asarray(bool(positive))
+        return _solve_args(self, jnp.asarray(lam, jnp.float32), edge_pair_array(self.size), pos)
 
     def with_relative_prior(self, x: Float[Array, "6 S S 3"]) -> "Problem":
         """The prior made relative to the brightness of a first estimate ``x``:
@@ -189,7 +197,7 @@ class Problem(NamedTuple):
 # fresh process would pay a compilation or cache load per operation). The edge pairs are
 # arguments, not constants: XLA would otherwise fold the whole Laplacian at compile time.
 @jax.jit
-def _solve_args(prob: Problem, lam: Float[Array, ""], pairs: Int[Array, "E 2"]) -> SolveArgs:
+def _solve_args(prob: Problem, lam: Float[Array, ""], pairs: Int[Array, "E 2"], positive) -> SolveArgs:
     ew = jnp.ones((pairs.shape[0], 3), jnp.float32) if prob.edge_w is None else prob.edge_w
     n = 6 * prob.size * prob.size
     # Diagonal of the weighted graph Laplacian: the sum of each texel's edge weights.
@@ -197,7 +205,8 @@ def _solve_args(prob: Problem, lam: Float[Array, ""], pairs: Int[Array, "E 2"]) 
     h = prob.h_data + lam * deg.reshape(prob.h_data.shape) / jnp.square(prob.map_scale)
     h_mean = jnp.mean(h)
     scale = prob.map_scale * jnp.sqrt(h_mean / jnp.maximum(h, 1e-12 * h_mean))
-    return SolveArgs(prob.op, prob.value, prob.sigma, prob.censored, scale, lam, 1e-3 * prob.map_scale, prob.map_scale, ew)
+    return SolveArgs(prob.op, prob.value, prob.sigma, prob.censored, scale, lam, 1e-3 * prob.map_scale, prob.map_scale, ew,
+                     positive)
 
 
 @jax.jit
@@ -268,8 +277,12 @@ def _problem_arrays(op: ProbeOperator, value, sigma, censored, reflectance):
     return diag_majoriser(op, sigma), map_scale(value, censored, jnp.mean(reflectance, axis=1))
 
 
-def z_from_x(x, args: SolveArgs, positivity: bool):
-    v = positive_inverse(x, args.tau) if positivity else x
+def z_from_x(x, args: SolveArgs, cfg: SolveConfig):
+    """The solver's variable for the map ``x`` (the inverse of :func:`map_from_z`)."""
+    if cfg.traced:
+        v = jnp.where(args.positive, positive_inverse(x, args.tau), x)
+    else:
+        v = positive_inverse(x, args.tau) if cfg.positivity else x
     return v / args.scale
 
 class LinearizedProblem(NamedTuple):

@@ -29,7 +29,7 @@ def _jsonable(v):
 
 @dataclasses.dataclass(frozen=True)
 class FaceLevel:
-    """One face size tried by the coarse-to-fine search: ``chi2_per_datum`` of its map
+    """One face size tried by the face search (:func:`~.pipeline.choose_face`): ``chi2_per_datum`` of its map
     (least-smoothed fit) against the data of the finest candidate, and the solve time."""
 
     size: int

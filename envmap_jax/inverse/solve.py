@@ -108,7 +108,7 @@ def _guarded(run, known, excess: float, n_guard: int):
     return guarded_run, (known[0], known[1], combined(known[2]))
 
 
-_z_from_x = jax.jit(z_from_x, static_argnums=2)
+_z_from_x = jax.jit(z_from_x, static_argnums=2)  # static: the SolveConfig
 _map_from_z = jax.jit(map_from_z, static_argnums=2)
 
 
@@ -207,12 +207,12 @@ def fit_map(
     padded = [pad_problem(prob)]
 
     def run(lam, x_start, c=cfg_linear):
-        args = padded[0].args(lam)
-        # "relative" and "smooth" differ only in the edge weights (data, not structure):
-        # one compiled program serves both.
-        key = c._replace(prior="smooth") if c.prior == "relative" else c
-        z, st = _solve_jit(_z_from_x(x_start, args, c.positivity), args, key)
-        x = _map_from_z(z, args, c)
+        args = padded[0].args(lam, positive=c.positivity)
+        # "relative" and "smooth" differ only in the edge weights, and the two stages only
+        # in the positivity switch (data, not structure): one compiled program serves all.
+        key = c._replace(prior="smooth" if c.prior == "relative" else c.prior, positivity=False, traced=True)
+        z, st = _solve_jit(_z_from_x(x_start, args, key), args, key)
+        x = _map_from_z(z, args, key)
         rec = {
             "prior_weight": float(lam), "chi2": float(st.chi2), "num_data": int(st.num_data), "steps": int(st.steps),
             "converged": bool(st.result_ok), "finite": bool(st.finite), "loss": float(st.loss),
