@@ -194,3 +194,34 @@ def test_padded_problem_has_the_same_objective_and_solution():
     np.testing.assert_allclose(float(sb.chi2), float(sa.chi2), rtol=1e-4)
     xa, xb = np.asarray(a.scale * za), np.asarray(b.scale * zb)
     np.testing.assert_allclose(xb, xa, rtol=1e-4, atol=1e-4 * float(np.max(np.abs(xa))))
+
+
+def test_traced_positivity_switch_gives_the_static_solves():
+    """fit_map compiles one program for both stages (SolveConfig.traced: the positivity
+    switch a value in SolveArgs). Each stage equals the solve compiled with the switch
+    as a constant: the unconstrained map, and the softplus-positive one started from it."""
+    from envmap_jax.inverse.problem import map_from_z, z_from_x
+
+    truth = procedural_sky(8)
+    view = ProbeView(37, 37, SphereCircle(18.5, 18.5, 16.0), None)
+    smp = ball_samples(view, parse_ball("chrome"), spp=2)
+    y = np.asarray(render_samples(truth, smp), np.float64)
+    sig = np.full_like(y, 0.05 * np.median(y))
+    yn = y + sig * np.random.default_rng(5).standard_normal(y.shape)
+    data = F.ProbeData(smp, jnp.asarray(yn, jnp.float32), jnp.asarray(sig, jnp.float32), jnp.zeros(y.shape, bool))
+    prob = F.make_problem(data, 8)
+    base = SolveConfig(loss="l2", prior="smooth", positivity=False)
+    traced = base._replace(traced=True)
+    x_start = jnp.full((6, 8, 8, 3), 1.0, jnp.float32) * prob.map_scale
+    for positivity in (False, True):
+        static = base._replace(positivity=positivity)
+        a_static, a_traced = prob.args(1e-3), prob.args(1e-3, positive=positivity)
+        start = jnp.maximum(x_start, 1e-3 * prob.map_scale)
+        z1, s1 = _solve_jit(z_from_x(start, a_static, static), a_static, static)
+        z2, s2 = _solve_jit(z_from_x(start, a_traced, traced), a_traced, traced)
+        x1, x2 = np.asarray(map_from_z(z1, a_static, static)), np.asarray(map_from_z(z2, a_traced, traced))
+        assert int(s1.steps) == int(s2.steps) >= 1
+        np.testing.assert_allclose(float(s2.chi2), float(s1.chi2), rtol=1e-5)
+        np.testing.assert_allclose(x2, x1, rtol=1e-4, atol=1e-5 * float(np.max(np.abs(x1))))
+        if positivity:
+            assert float(x2.min()) >= 0.0  # softplus, which float32 may round to 0 far below tau
