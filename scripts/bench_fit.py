@@ -68,20 +68,20 @@ def run_optx(prob, err, solver, linear, steps_list, lam=1e-6, cg_steps=100):
     """Time (after compilation) and error after k outer steps, for k in steps_list."""
     cfg = P.SolveConfig(solver=solver, loss="l2", positivity=False, linear=linear, cg_steps=cg_steps)
     args = prob.args(lam)
-    z0 = P.z_from_x(jnp.full((6, prob.size, prob.size, 3), prob.map_scale), args, cfg)
+    x0 = jnp.full((6, prob.size, prob.size, 3), prob.map_scale)
     traj, compile_s = [], None
     for k in steps_list:
         c = cfg._replace(max_steps=k)
         t = time.perf_counter()
-        z, st = S._solve_jit(z0, args, c)
-        jax.block_until_ready(z)
+        x, st = S._solve_jit(x0, args, c)
+        jax.block_until_ready(x)
         tc = time.perf_counter() - t
         t = time.perf_counter()
-        z, st = S._solve_jit(z0, args, c)
-        jax.block_until_ready(z)
+        x, st = S._solve_jit(x0, args, c)
+        jax.block_until_ready(x)
         dt = time.perf_counter() - t
         compile_s = max(compile_s or 0.0, tc - dt)
-        traj.append((dt, err(P.map_from_z(z, args, c)), int(st.steps)))
+        traj.append((dt, err(x), int(st.steps)))
         if int(st.steps) < k:
             break  # converged before k steps: more steps change nothing
     return traj, compile_s

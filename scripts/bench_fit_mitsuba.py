@@ -116,7 +116,9 @@ def time_cli(pixels: np.ndarray, ldr: bool, sphere, fov: float, ball: str, rel) 
                 out["error"] = f"exit {r.returncode}: {r.stderr.strip()[-300:]}"
                 break
             with open(rep) as fh:
-                out[label.replace("_s", "_face")] = json.load(fh)["face"]["size"]
+                report = json.load(fh)
+            out[label.replace("_s", "_face")] = report["face"]["size"]
+            out[label.replace("_s", "_stages_s")] = report["time_s"]  # the fit's own stages (no imports)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return out

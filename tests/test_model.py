@@ -187,12 +187,12 @@ def test_padded_problem_has_the_same_objective_and_solution():
 
     ga, gb = jax.grad(obj)(z, a), jax.grad(obj)(z, b)
     np.testing.assert_allclose(np.asarray(gb), np.asarray(ga), rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(ga))))
-    z0 = jnp.zeros((6, 8, 8, 3), jnp.float32)
-    za, sa = _solve_jit(z0, a, cfg)
-    zb, sb = _solve_jit(z0, b, cfg)
+    x0 = jnp.full((6, 8, 8, 3), 1.0, jnp.float32) * prob.map_scale
+    xa, sa = _solve_jit(x0, a, cfg)
+    xb, sb = _solve_jit(x0, b, cfg)
     assert float(sa.num_data) == float(sb.num_data)
     np.testing.assert_allclose(float(sb.chi2), float(sa.chi2), rtol=1e-4)
-    xa, xb = np.asarray(a.scale * za), np.asarray(b.scale * zb)
+    xa, xb = np.asarray(xa), np.asarray(xb)
     np.testing.assert_allclose(xb, xa, rtol=1e-4, atol=1e-4 * float(np.max(np.abs(xa))))
 
 
@@ -200,8 +200,6 @@ def test_traced_positivity_switch_gives_the_static_solves():
     """fit_map compiles one program for both stages (SolveConfig.traced: the positivity
     switch a value in SolveArgs). Each stage equals the solve compiled with the switch
     as a constant: the unconstrained map, and the softplus-positive one started from it."""
-    from envmap_jax.inverse.problem import map_from_z, z_from_x
-
     truth = procedural_sky(8)
     view = ProbeView(37, 37, SphereCircle(18.5, 18.5, 16.0), None)
     smp = ball_samples(view, parse_ball("chrome"), spp=2)
@@ -217,9 +215,9 @@ def test_traced_positivity_switch_gives_the_static_solves():
         static = base._replace(positivity=positivity)
         a_static, a_traced = prob.args(1e-3), prob.args(1e-3, positive=positivity)
         start = jnp.maximum(x_start, 1e-3 * prob.map_scale)
-        z1, s1 = _solve_jit(z_from_x(start, a_static, static), a_static, static)
-        z2, s2 = _solve_jit(z_from_x(start, a_traced, traced), a_traced, traced)
-        x1, x2 = np.asarray(map_from_z(z1, a_static, static)), np.asarray(map_from_z(z2, a_traced, traced))
+        x1, s1 = _solve_jit(start, a_static, static)
+        x2, s2 = _solve_jit(start, a_traced, traced)
+        x1, x2 = np.asarray(x1), np.asarray(x2)
         assert int(s1.steps) == int(s2.steps) >= 1
         np.testing.assert_allclose(float(s2.chi2), float(s1.chi2), rtol=1e-5)
         np.testing.assert_allclose(x2, x1, rtol=1e-4, atol=1e-5 * float(np.max(np.abs(x1))))

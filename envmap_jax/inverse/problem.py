@@ -129,9 +129,6 @@ def data_residual(x, args: SolveArgs):
     return jnp.where(args.censored, jnp.minimum(r, 0.0), r)
 
 
-_data_residual = jax.jit(data_residual)
-
-
 def prior_residual(x, args: SolveArgs, cfg: SolveConfig):
     d = edge_differences(x) / args.map_scale * jnp.sqrt(args.edge_w)
     if cfg.prior == "tv":
@@ -183,7 +180,9 @@ class Problem(NamedTuple):
         Gauss-Newton matrix's diagonal uniform (``z`` is dimensionless, ~1). ``positive``:
         the positivity switch as a value (for :class:`SolveConfig` ``traced``), or None."""
         pos = None if positive is None else jnp.asarray(bool(positive))
-        return _solve_args(self, jnp.asarray(lam, jnp.float32), edge_pair_array(self.size), pos)
+        # Edge weights always as an array: one compiled set-up for every prior.
+        full = self._replace(edge_w=self.edge_weights())
+        return _solve_args(full, jnp.asarray(lam, jnp.float32), edge_pair_array(self.size), pos)
 
     def with_relative_prior(self, x: Float[Array, "6 S S 3"]) -> "Problem":
         """The prior made relative to the brightness of a first estimate ``x``:
@@ -310,8 +309,11 @@ def linearize_problem(problem: Problem, x: np.ndarray, loss: str = "l2", delta: 
     (see :class:`LinearizedProblem` and the module doc)."""
     size = problem.size
     n = 6 * size * size
-    args = problem.args(1.0)
-    r = np.asarray(_data_residual(jnp.asarray(x, jnp.float32), args))
+    # The whitened residual (the operator's program is the face search's; the rest on the
+    # host): a censored row is active where its bound is violated (r < 0), and then its
+    # one-sided residual is r itself.
+    m = np.asarray(apply_operator(problem.op, jnp.asarray(x, jnp.float32)))
+    r = (m - np.asarray(problem.value, np.float32)) / np.asarray(problem.sigma, np.float32)
     censored = np.asarray(problem.censored)
     active = (~censored) | (r < 0)
     w = np.where(active, 1.0 / np.square(np.asarray(problem.sigma, np.float64)), 0.0)

@@ -83,11 +83,14 @@ def _stats(z, args, cfg, steps, ok):
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
-def _solve_jit(z0, args: SolveArgs, cfg: SolveConfig):
+def _solve_jit(x0, args: SolveArgs, cfg: SolveConfig):
+    """One solve from the map ``x0``: the map reached and its :class:`SolveStats` (the
+    variable change both ways inside, so a face costs one program)."""
     fn = lambda z, a: residuals(z, a, cfg)  # noqa: E731
+    z0 = z_from_x(x0, args, cfg)
     sol = optx.least_squares(fn, least_squares_solver(solver_spec(cfg)), z0, args, max_steps=cfg.max_steps, throw=False)
     ok = sol.result == optx.RESULTS.successful
-    return sol.value, _stats(sol.value, args, cfg, sol.stats["num_steps"], ok)
+    return map_from_z(sol.value, args, cfg), _stats(sol.value, args, cfg, sol.stats["num_steps"], ok)
 
 
 def _guarded(run, known, excess: float, n_guard: int):
@@ -106,10 +109,6 @@ def _guarded(run, known, excess: float, n_guard: int):
         return x, combined(rec)
 
     return guarded_run, (known[0], known[1], combined(known[2]))
-
-
-_z_from_x = jax.jit(z_from_x, static_argnums=2)  # static: the SolveConfig
-_map_from_z = jax.jit(map_from_z, static_argnums=2)
 
 
 class MapFit(NamedTuple):
@@ -211,8 +210,7 @@ def fit_map(
         # "relative" and "smooth" differ only in the edge weights, and the two stages only
         # in the positivity switch (data, not structure): one compiled program serves all.
         key = c._replace(prior="smooth" if c.prior == "relative" else c.prior, positivity=False, traced=True)
-        z, st = _solve_jit(_z_from_x(x_start, args, key), args, key)
-        x = _map_from_z(z, args, key)
+        x, st = _solve_jit(jnp.asarray(x_start, jnp.float32), args, key)
         rec = {
             "prior_weight": float(lam), "chi2": float(st.chi2), "num_data": int(st.num_data), "steps": int(st.steps),
             "converged": bool(st.result_ok), "finite": bool(st.finite), "loss": float(st.loss),
