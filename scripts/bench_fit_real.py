@@ -10,14 +10,15 @@ Per photo (or bracket set) of ../shared/data/probes:
               (envmap_jax.inverse.photo.clipped_light_bound, reflectance 1: valid for any ball);
   brackets    the exposure times used and how (EXIF / measured), the response's exponent;
   fit         one whole ``envmap-jax fit`` call in a fresh process (so the benchmark follows
-              the pipeline whatever its Python signature): exit code, chi2/N from its report,
+              the pipeline whatever its Python signature): exit code, the face and the final
+              fit's chi2/N from its report,
               the brightest light's power in the fitted map (luminance x sr over the texels
               within half of its peak), wall time and peak memory (VmHWM of the child,
               sampled every 50 ms).
 
 Writes notebooks/results/bench_fit_real.{json,png} and prints a Markdown table.
 
-    python scripts/bench_fit_real.py [--quick] [--no-fit] [--timeout 600]
+    python scripts/bench_fit_real.py [--quick] [--no-fit] [--timeout 600] [--fit-args '...' --tag T]
 
 ``--quick``: tokyo, the olapietka crops (rec1-3, measured exposures) and two everett crops.
 """
@@ -60,24 +61,6 @@ def reference(name):
     return (l + n - r) / 2, (t + n - b) / 2, ((n - r - l) + (n - b - t)) / 4
 
 
-def find_key(obj, key):
-    """First value under ``key`` anywhere in a nested JSON object (the report's layout is
-    the pipeline's business; the benchmark only reads a few numbers from it)."""
-    if isinstance(obj, dict):
-        if key in obj:
-            return obj[key]
-        for v in obj.values():
-            got = find_key(v, key)
-            if got is not None:
-                return got
-    elif isinstance(obj, list):
-        for v in obj:
-            got = find_key(v, key)
-            if got is not None:
-                return got
-    return None
-
-
 def brightest_light_power(path: Path) -> float | None:
     """Luminance x sr of the fitted map's brightest light: the texels within half of the
     peak luminance, connected or not (the map is small)."""
@@ -95,10 +78,10 @@ def brightest_light_power(path: Path) -> float | None:
     return float((lum * omega)[sel].sum())
 
 
-def run_fit(files, workdir: Path, timeout: int):
+def run_fit(files, workdir: Path, timeout: int, extra: list[str]):
     out = workdir / "map.exr"
     rep = workdir / "report.json"
-    cmd = [str(ROOT / ".venv" / "bin" / "envmap-jax"), "fit", *map(str, files), "--out", str(out), "--report", str(rep)]
+    cmd = [sys.executable, "-m", "envmap_jax.cli", "fit", *map(str, files), "--out", str(out), "--report", str(rep), *extra]
     t0 = time.perf_counter()
     with open(workdir / "stdout", "w") as so, open(workdir / "stderr", "w") as se:
         proc = subprocess.Popen(cmd, stdout=so, stderr=se, text=True)
@@ -126,8 +109,11 @@ def run_fit(files, workdir: Path, timeout: int):
            "stderr": err.splitlines()[-3:] if err else []}
     if rep.exists():
         report = json.loads(rep.read_text())
-        res["chi2_per_datum"] = find_key(report, "chi2_per_datum")
-        res["prior_weight"] = find_key(report, "prior_weight")
+        # The final fit's misfit (the report also holds each face level's least-smoothed
+        # misfit under face.levels, which a search for the first such key would return).
+        res["chi2_per_datum"] = (report.get("residual") or {}).get("chi2_per_datum")
+        res["face"] = (report.get("face") or {}).get("size")
+        res["prior_weight"] = report.get("prior_weight")
         noise = report.get("noise_estimate") or {}
         res["model_error"] = noise.get("model_error")
         res["model_error_rule"] = noise.get("model_error_rule")
@@ -139,7 +125,7 @@ def run_fit(files, workdir: Path, timeout: int):
     return res
 
 
-def analyse(case, fit: bool, timeout: int):
+def analyse(case, fit: bool, timeout: int, extra: list[str]):
     from envmap_jax.errors import EnvmapError
     from envmap_jax.inverse.detect import detect_sphere
     from envmap_jax.inverse.noise import estimate_photo_noise
@@ -177,7 +163,7 @@ def analyse(case, fit: bool, timeout: int):
         row["detect"] = {"time_s": time.perf_counter() - t0, "error": str(exc)}
     if fit:
         with tempfile.TemporaryDirectory() as tmp:
-            row["fit"] = run_fit(case["files"], Path(tmp), timeout)
+            row["fit"] = run_fit(case["files"], Path(tmp), timeout, extra)
     return row
 
 
@@ -195,7 +181,7 @@ def _weight(pw) -> str:
 
 def table(rows) -> str:
     head = ("| photo | size | outline err % | conf | JPEG q | sigma (code) | clipped bound | exposures | "
-            "fit exit | chi2/N | model error k | prior weight | light power | time s | peak MiB |")
+            "fit exit | face | chi2/N | model error k | prior weight | light power | time s | peak MiB |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         d, f, b = r.get("detect", {}), r.get("fit", {}), r.get("brackets")
@@ -206,7 +192,7 @@ def table(rows) -> str:
             fmt(r["noise"]["jpeg_quality"]), fmt(r["noise"]["sigma_median"], ".4f"),
             "-" if not cl else f">= {cl['luminance_power_lower_bound']:.3g}",
             "-" if not b else f"{b['source']} " + ",".join(f"{t:.3g}" for t in b["exposure_times"]),
-            fmt(f.get("exit")), fmt(f.get("chi2_per_datum"), ".3g"), fmt(f.get("model_error"), ".3g"),
+            fmt(f.get("exit")), fmt(f.get("face")), fmt(f.get("chi2_per_datum"), ".3g"), fmt(f.get("model_error"), ".3g"),
             _weight(f.get("prior_weight")), fmt(f.get("light_power"), ".3g"),
             fmt(f.get("time_s"), ".1f"), fmt(f.get("peak_rss_mib"), ".0f")]) + " |")
     return "\n".join(lines)
@@ -242,22 +228,27 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--no-fit", action="store_true", help="detection, noise and bounds only")
     ap.add_argument("--timeout", type=int, default=600, help="seconds per envmap-jax fit call")
+    ap.add_argument("--fit-args", default="", help="extra `envmap-jax fit` flags, e.g. '--model-error auto' "
+                    "(the results then go to bench_fit_real_<tag>.json, --tag)")
+    ap.add_argument("--tag", default="", help="suffix of the result files")
     args = ap.parse_args(argv)
+    extra = args.fit_args.split()
     if not DATA.exists():
         print(f"real data not found at {DATA}", file=sys.stderr)
         return 2
     rows = []
     for case in cases(args.quick):
         t0 = time.perf_counter()
-        row = analyse(case, not args.no_fit, args.timeout)
+        row = analyse(case, not args.no_fit, args.timeout, extra)
         rows.append(row)
         print(f"{case['name']}: {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     import platform
 
     cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), platform.processor())
     OUT.mkdir(parents=True, exist_ok=True)
-    suffix = "_quick" if args.quick else ""
-    (OUT / f"bench_fit_real{suffix}.json").write_text(json.dumps({"cpu": cpu, "quick": args.quick, "rows": rows}, indent=1,
+    suffix = ("_quick" if args.quick else "") + (f"_{args.tag}" if args.tag else "")
+    (OUT / f"bench_fit_real{suffix}.json").write_text(json.dumps({"cpu": cpu, "quick": args.quick, "fit_args": extra,
+                                                                 "rows": rows}, indent=1,
                                                                  default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
     plot(rows, OUT / f"bench_fit_real{suffix}.png")
     print(f"CPU: {cpu}\n")

@@ -195,9 +195,11 @@ def edge_pairs(size: int) -> Int[Array, "E 2"]:
     return jnp.asarray(edge_pair_array(size))
 
 
-def edge_differences(x: Float[Array, "6 S S C"]) -> Float[Array, "E C"]:
-    """``x_i - x_j`` over :func:`edge_pairs`; ``|D x|^2 = x^T L x`` with ``L`` the graph Laplacian."""
+def edge_differences(x: Float[Array, "6 S S C"], pairs: Int[Array, "E 2"] | None = None) -> Float[Array, "E C"]:
+    """``x_i - x_j`` over :func:`edge_pairs`; ``|D x|^2 = x^T L x`` with ``L`` the graph Laplacian.
+    ``pairs``: the face's :func:`edge_pair_array` passed in as an argument (inside a
+    compiled solve, so the program does not embed them as a constant), or None."""
     size, chans = x.shape[1], x.shape[3]
-    pairs = edge_pairs(size)
+    pairs = edge_pairs(size) if pairs is None else pairs
     flat = x.reshape(-1, chans)
     return flat[pairs[:, 0]] - flat[pairs[:, 1]]

@@ -114,6 +114,9 @@ class SolveArgs(eqx.Module):
     map_scale: Float[Array, ""]
     edge_w: Float[Array, "E 3"]  # per-edge prior weights (1: the plain quadratic prior)
     positive: Bool[Array, ""] | None = None  # x = positive(D z)? (read under SolveConfig.traced)
+    # The prior's edge pairs, an argument: as a constant, the program would embed them
+    # (0.4 MB at face 64) in each place they are used.
+    pairs: Int[Array, "E 2"] | None = None
 
 
 def map_from_z(z, args: SolveArgs, cfg: SolveConfig):
@@ -130,7 +133,7 @@ def data_residual(x, args: SolveArgs):
 
 
 def prior_residual(x, args: SolveArgs, cfg: SolveConfig):
-    d = edge_differences(x) / args.map_scale * jnp.sqrt(args.edge_w)
+    d = edge_differences(x, args.pairs) / args.map_scale * jnp.sqrt(args.edge_w)
     if cfg.prior == "tv":
         d = robust_residual(d, "huber", cfg.prior_delta)
     elif cfg.prior not in ("smooth", "relative"):
@@ -205,7 +208,7 @@ def _solve_args(prob: Problem, lam: Float[Array, ""], pairs: Int[Array, "E 2"], 
     h_mean = jnp.mean(h)
     scale = prob.map_scale * jnp.sqrt(h_mean / jnp.maximum(h, 1e-12 * h_mean))
     return SolveArgs(prob.op, prob.value, prob.sigma, prob.censored, scale, lam, 1e-3 * prob.map_scale, prob.map_scale, ew,
-                     positive)
+                     positive, pairs)
 
 
 @jax.jit
