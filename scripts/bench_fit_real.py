@@ -21,6 +21,8 @@ Writes notebooks/results/bench_fit_real.{json,png} and prints a Markdown table.
     python scripts/bench_fit_real.py [--quick] [--no-fit] [--timeout 600] [--fit-args '...' --tag T]
 
 ``--quick``: tokyo, the olapietka crops (rec1-3, measured exposures) and two everett crops.
+The full run then fits every other image under probes/ alone, with no hints (``--no-sweep``
+skips it): exit status, time, and the command's last line on stderr.
 """
 
 from __future__ import annotations
@@ -54,6 +56,15 @@ def cases(quick: bool):
         out.append({"name": f"everett/dir_{i}", "files": [DATA / "multi_illumination_everett_kitchen2" / "probes" /
                                                           f"dir_{i}_chrome32.jpg"]})
     return out
+
+
+def sweep_files(covered) -> list[Path]:
+    """Every image under ../shared/data/probes that no case above fits (the other everett
+    crops and scene photos, the thumbnail, the label map, the olapietka background plate):
+    the done-when's "every photo, no hints"."""
+    done = {Path(f).resolve() for c in covered for f in c["files"]}
+    exts = {".jpg", ".jpeg", ".png", ".exr", ".hdr", ".tif", ".tiff"}
+    return sorted(p for p in DATA.rglob("*") if p.suffix.lower() in exts and p.resolve() not in done)
 
 
 def reference(name):
@@ -231,28 +242,44 @@ def main(argv=None):
     ap.add_argument("--fit-args", default="", help="extra `envmap-jax fit` flags, e.g. '--model-error auto' "
                     "(the results then go to bench_fit_real_<tag>.json, --tag)")
     ap.add_argument("--tag", default="", help="suffix of the result files")
+    ap.add_argument("--no-sweep", action="store_true",
+                    help="skip the sweep: every other image under probes/ fitted alone, with no hints (full run only)")
+    ap.add_argument("--sweep-only", action="store_true", help="only the sweep (to bench_fit_real_sweep.json)")
     args = ap.parse_args(argv)
     extra = args.fit_args.split()
     if not DATA.exists():
         print(f"real data not found at {DATA}", file=sys.stderr)
         return 2
     rows = []
-    for case in cases(args.quick):
+    for case in ([] if args.sweep_only else cases(args.quick)):
         t0 = time.perf_counter()
         row = analyse(case, not args.no_fit, args.timeout, extra)
         rows.append(row)
         print(f"{case['name']}: {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+    sweep = []
+    if not args.quick and not args.no_sweep and not args.no_fit:
+        for f in sweep_files(cases(False)):
+            with tempfile.TemporaryDirectory() as tmp:
+                res = run_fit([f], Path(tmp), args.timeout, extra)
+            sweep.append({"file": str(f.relative_to(DATA)), **res})
+            print(f"sweep {f.name}: exit {res['exit']} in {res['time_s']:.1f} s", file=sys.stderr, flush=True)
     import platform
 
     cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), platform.processor())
     OUT.mkdir(parents=True, exist_ok=True)
-    suffix = ("_quick" if args.quick else "") + (f"_{args.tag}" if args.tag else "")
+    suffix = ("_quick" if args.quick else "_sweep" if args.sweep_only else "") + (f"_{args.tag}" if args.tag else "")
     (OUT / f"bench_fit_real{suffix}.json").write_text(json.dumps({"cpu": cpu, "quick": args.quick, "fit_args": extra,
-                                                                 "rows": rows}, indent=1,
+                                                                 "rows": rows, "sweep": sweep}, indent=1,
                                                                  default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
-    plot(rows, OUT / f"bench_fit_real{suffix}.png")
+    if rows:
+        plot(rows, OUT / f"bench_fit_real{suffix}.png")
     print(f"CPU: {cpu}\n")
     print(table(rows))
+    if sweep:
+        print("\n| file (fitted alone, no hints) | exit | time s | what the command said |\n|---|---|---|---|")
+        for r in sweep:
+            said = r["stderr"][-1] if r.get("stderr") else ""
+            print(f"| {r['file']} | {r['exit']} | {r['time_s']:.1f} | {said[:160]} |")
     return 0
 
 

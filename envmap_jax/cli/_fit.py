@@ -116,10 +116,10 @@ def fit_config_from_args(args):
             raise UsageError("--prior-weight must be auto, discrepancy, model_error, gcv, misfit or a number >= 0; "
                              f"got {args.prior_weight!r}")
     model_error = args.model_error
-    if model_error != "auto":
+    if model_error not in ("auto", "photo"):
         model_error = floats(model_error, 1, "--model-error")[0]
         if not (model_error >= 0 and math.isfinite(model_error)):
-            raise UsageError(f"--model-error must be auto or a number >= 0; got {args.model_error!r}")
+            raise UsageError(f"--model-error must be photo, auto or a number >= 0; got {args.model_error!r}")
     roughness = None
     if args.roughness is not None:
         roughness = "fit" if args.roughness == "fit" else floats(args.roughness, 1, "--roughness")[0]
@@ -286,9 +286,10 @@ def add_fit_parser(sub) -> None:
                    help="put the map in the world frame: the camera's orientation in degrees (R_y R_x R_z, "
                         "camera-to-world; a camera looking straight up is 0,90,0; docs/conventions.md)")
     s.add_argument("--report", default=None, metavar="F", help="JSON report of the fit")
-    s.add_argument("--model-error", default="0.02",
-                   help="model error relative to the local maximum, added to the noise: a number (default 0.02) or "
-                        "auto (estimated from the least-smoothed fit; the report says what and whether it was used)")
+    s.add_argument("--model-error", default="photo",
+                   help="model error relative to the local maximum, added to the noise: photo (the default: estimated "
+                        "for an 8-bit photo, 0.02 for a linear HDR one), auto (estimated from the least-smoothed fit; "
+                        "the report says what and whether it was used) or a number")
     s.add_argument("--loss", default="auto", choices=["auto", "l2", "huber", "cauchy"],
                    help="data loss (auto: l2; a robust loss drops a sun's energy, and several views' photographers are masked)")
     s.add_argument("--prior-weight", default="auto", metavar="W",

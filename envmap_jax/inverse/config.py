@@ -62,7 +62,9 @@ class FitConfig:
     * ``orthographic``: None (perspective when a field of view is known), True or False.
 
     Data: ``model_error`` (relative to the local maximum, added to the noise; ``"auto"``:
-    estimated from the least-smoothed fit at the face chosen, :mod:`.noise_level`, with
+    estimated from the least-smoothed fit at the face chosen, :mod:`.noise_level`;
+    ``"photo"``, the default: estimated for photos made from 8-bit codes (any input not a
+    linear float file), 0.02 for linear HDR photos; in either case
     :attr:`provisional_model_error` for the face search and for the paths that do not
     estimate it: several views, batches, the parametric model),
     ``spp`` (sub-pixel samples per side), ``margin`` (pixels inside the outline; None:
@@ -89,7 +91,7 @@ class FitConfig:
     face_criterion: Literal["gcv", "cap"] = "gcv"
     interpolation: InterpolationChoice = "auto"
     orthographic: Union[bool, None] = None
-    model_error: Union[float, Literal["auto"]] = 0.02
+    model_error: Union[float, Literal["auto", "photo"]] = "photo"
     spp: int = 2
     margin: Union[float, None] = None
     max_radius: int = 448
@@ -126,9 +128,9 @@ class FitConfig:
         elif not (float(self.prior_weight) >= 0 and math.isfinite(float(self.prior_weight))):
             raise ValueError(f"prior_weight must be a rule or a number >= 0; got {self.prior_weight!r}")
         me = self.model_error
-        if not (me == "auto" or (isinstance(me, (int, float)) and not isinstance(me, bool) and me >= 0
-                                 and math.isfinite(me))):
-            raise ValueError(f"model_error must be 'auto' or a number >= 0; got {me!r}")
+        if not (me in ("auto", "photo") or (isinstance(me, (int, float)) and not isinstance(me, bool) and me >= 0
+                                            and math.isfinite(me))):
+            raise ValueError(f"model_error must be 'auto', 'photo' or a number >= 0; got {me!r}")
         r = self.roughness
         if r is not None and not (r == "fit" or (isinstance(r, (int, float)) and not isinstance(r, bool)
                                                   and 0.0 <= float(r) <= 1.0)):
@@ -153,9 +155,15 @@ class FitConfig:
 
     @property
     def provisional_model_error(self) -> float:
-        """``model_error`` as a number: the given one, or 0.02 for ``"auto"`` (what the face
-        search compares levels under, before the estimate)."""
-        return 0.02 if self.model_error == "auto" else float(self.model_error)
+        """``model_error`` as a number: the given one, or 0.02 for ``"auto"`` and ``"photo"``
+        (what the face search compares levels under, before the estimate)."""
+        return 0.02 if self.model_error in ("auto", "photo") else float(self.model_error)
+
+    def estimates_model_error(self, from_codes: bool) -> bool:
+        """Whether the fit estimates the model error (:mod:`.noise_level`): ``"auto"``, or
+        ``"photo"`` for a photo made from 8-bit codes (``from_codes``: JPEG or PNG, whose
+        quantisation, block artefacts and demosaicing no fixed fraction describes)."""
+        return self.model_error == "auto" or (self.model_error == "photo" and from_codes)
 
     @property
     def data_loss(self) -> Loss:

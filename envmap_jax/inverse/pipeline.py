@@ -535,7 +535,7 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
         prob, start, floor_misfit, excess, level = search.problem, search.start, search.floor_misfit, None, None
         window = texel_window(loc.view.circle.r, face.size)
         used = False
-        if cfg.model_error == "auto":
+        if cfg.estimates_model_error(not all(ph.hdr for ph in loaded)):
             if start is None:
                 start = _least_smoothed(prob, cfg)
             level, est_data, est_prob = estimate_noise_level(loc.work, data, prob, start.faces, window)
@@ -589,7 +589,8 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
                      estimate=level.to_dict(), estimate_used=False)
     else:
         noise.update(model_error=cfg.provisional_model_error,
-                     model_error_rule=("given" if cfg.model_error != "auto" else "fixed (the parametric model)")
+                     model_error_rule=("fixed (the parametric model)" if cfg.estimates_model_error(not all(ph.hdr for ph in loaded))
+                                       else "fixed (a linear HDR photo)" if cfg.model_error == "photo" else "given")
                      + f", relative to the local maximum over {window}x{window} pixels (3 texels)")
     report = FitReport(
         photos=tuple(ph.source for ph in loaded), merged_brackets=len(loaded) > 1, views=1, sphere=loc.sphere,
@@ -687,7 +688,7 @@ def _fit_several_views(loaded, ball, cfg: FitConfig, sphere, fov, rotations, exp
         solve=SolveSummary(int(joint["iterations"]), int(joint["solves"]), bool(joint["converged"])),
         residual=ResidualSummary.of(*(np.concatenate(a) for a in zip(*parts))), noise={"model_error": cfg.provisional_model_error,
                                                                                  "model_error_rule": "fixed: several views do not estimate it"
-                                                                                 if cfg.model_error == "auto" else "given"},
+                                                                                 if cfg.model_error in ("auto", "photo") else "given"},
         uncertainty="posterior std of the joint solve" if cfg.uncertainty else None, frame="view 0's camera frame",
         time_s={"solve": t_fit - t_start, "total": time.perf_counter() - t_start}, warnings=tuple(found),
         details=details)
