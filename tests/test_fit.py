@@ -414,3 +414,34 @@ def test_face_search_starts_at_the_two_finest_levels_and_steps_down_while_the_fi
     assert found["sun"][:2] == (32, [16, 32]) and "finest allowed" in found["sun"][2]
     assert found["face16"][:2] == (16, [16, 32, 8]) and "next finer face lowers GCV by less" in found["face16"][2]
     assert found["constant"][:2] == (8, [16, 32, 8]) and "coarsest searched" in found["constant"][2]
+
+
+def test_model_error_photo_estimates_for_8_bit_photos_and_keeps_2_percent_for_hdr():
+    """The default ``model_error="photo"``: the fit estimates the model error
+    (:mod:`~envmap_jax.inverse.noise_level`) for a photo made from 8-bit codes and keeps 2 %
+    of the local maximum for a linear HDR one; the report's rule says which."""
+    from helpers import orthographic_probe_photo
+    from envmap_jax.inverse.config import DEFAULTS, FitConfig
+    from envmap_jax.inverse.photo import photo_from_array
+    from envmap_jax.inverse.response import srgb_oetf
+    from envmap_jax.maps.procedural import default_sky
+
+    assert DEFAULTS.model_error == "photo"
+    assert DEFAULTS.estimates_model_error(True) and not DEFAULTS.estimates_model_error(False)
+    assert FitConfig(model_error="auto").estimates_model_error(False)
+    assert not FitConfig(model_error=0.05).estimates_model_error(True)
+    with pytest.raises(ValueError, match="model_error"):
+        FitConfig(model_error="jpeg")
+    w, circle = 96, (48.0, 48.0, 44.0)
+    hdr = orthographic_probe_photo(default_sky(sun_radiance=0.0), w, w, circle, noise=0.003, supersample=2)
+    lin = np.asarray(hdr.linear, np.float64)
+    code = np.round(np.clip(srgb_oetf(np.clip(lin / np.percentile(lin, 99.0), 0.0, None)), 0, 1) * 255) / 255
+    ldr = photo_from_array(code.astype(np.float32), hdr=False)
+    rules = {}
+    for name, photo in (("hdr", hdr), ("ldr", ldr)):
+        rep = F.fit_probe(photo, sphere=circle, uncertainty=False).report
+        rules[name] = rep.noise["model_error_rule"]
+    print(rules)
+    assert rules["hdr"].startswith("fixed (a linear HDR photo)")
+    # the estimate made: used ("estimated: ..."), or reported with why it was not
+    assert rules["ldr"].startswith("estimated") or "the estimate (k = " in rules["ldr"]
