@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import time
 
 import jax
@@ -249,6 +250,7 @@ def bench_cli(out_dir: str, photo_size: int, sizes: list[int], fov: float = 20.0
         fig.savefig(os.path.join(out_dir, name + ".png"), dpi=110)
     except Exception as exc:  # the plot is a convenience
         print("plot skipped:", exc)
+    shutil.rmtree(work, ignore_errors=True)
     return out
 
 
@@ -286,6 +288,7 @@ def bench_uncertainty(out_dir: str, photo_size: int = 256, fov: float = 20.0) ->
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, "bench_fit_uncertainty.json"), "w") as f:
         json.dump(out, f, indent=1)
+    shutil.rmtree(os.path.dirname(path), ignore_errors=True)
     return out
 
 
