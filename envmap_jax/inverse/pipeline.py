@@ -340,7 +340,7 @@ def choose_face(work: Photo, view: ProbeView, ball: Ball, config: FitConfig, mar
         score(sizes[0], None)
     size = sizes[k]
     _, smp, data, prob, start, floor_misfit = scored[size]
-    stop = ("the finest allowed: it lowers GCV by at least " f"{_FACE_MIN_GAIN:.0%} over the next coarser"
+    stop = (f"the finest allowed: it lowers GCV by at least {_FACE_MIN_GAIN:.0%} over the next coarser"
             if k == len(sizes) - 1 else
             "the coarsest searched" if k == 0 else
             f"the next finer face lowers GCV by less than {_FACE_MIN_GAIN:.0%}, and this one by more over the next coarser")
