@@ -223,8 +223,9 @@ if p is not None and sets:
 # ## The fits (from `scripts/bench_fit_real.py`)
 #
 # When the benchmark has been run, its table: outline error, confidence, the noise model,
-# the clipped bound, the exposures, and the whole `envmap-jax fit` call's χ²/N, the
-# brightest light's power, time and peak memory.
+# the clipped bound, the exposures, and the whole `envmap-jax fit` call's face, χ²/N (of
+# the final fit, in the noise it used), the model error it estimated, the prior weight it
+# chose, the brightest light's power, time and peak memory.
 
 # %%
 for fname in ("bench_fit_real.json", "bench_fit_real_quick.json"):
@@ -233,9 +234,11 @@ for fname in ("bench_fit_real.json", "bench_fit_real_quick.json"):
         res = json.loads(path.read_text())
         print(f"{fname} (CPU {res['cpu']}):")
         print_table([[r["name"], r.get("detect", {}).get("confidence"), r["noise"]["jpeg_quality"],
-                      r.get("fit", {}).get("chi2_per_datum"), r.get("fit", {}).get("light_power"),
-                      r.get("fit", {}).get("time_s")] for r in res["rows"]],
-                    ["photo", "confidence", "JPEG q", "chi2/N", "light power", "fit s"])
+                      r.get("fit", {}).get("face"), r.get("fit", {}).get("chi2_per_datum"),
+                      r.get("fit", {}).get("model_error"), (r.get("fit", {}).get("prior_weight") or {}).get("value"),
+                      r.get("fit", {}).get("light_power"), r.get("fit", {}).get("time_s")] for r in res["rows"]],
+                    ["photo", "confidence", "JPEG q", "face", "chi2/N", "model error k", "prior weight",
+                     "light power", "fit s"])
         break
 else:
     print("scripts/bench_fit_real.py has not been run yet")
