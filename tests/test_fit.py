@@ -417,7 +417,7 @@ def test_face_search_starts_at_the_two_finest_levels_and_steps_down_while_the_fi
 
 
 def test_model_error_photo_estimates_for_8_bit_photos_and_keeps_2_percent_for_hdr():
-    """The default ``model_error="photo"``: the fit estimates the model error
+    """``model_error="photo"``: the fit estimates the model error
     (:mod:`~envmap_jax.inverse.noise_level`) for a photo made from 8-bit codes and keeps 2 %
     of the local maximum for a linear HDR one; the report's rule says which."""
     from helpers import orthographic_probe_photo
@@ -426,8 +426,9 @@ def test_model_error_photo_estimates_for_8_bit_photos_and_keeps_2_percent_for_hd
     from envmap_jax.inverse.response import srgb_oetf
     from envmap_jax.maps.procedural import default_sky
 
-    assert DEFAULTS.model_error == "photo"
-    assert DEFAULTS.estimates_model_error(True) and not DEFAULTS.estimates_model_error(False)
+    photo_cfg = FitConfig(model_error="photo")
+    assert photo_cfg.estimates_model_error(True) and not photo_cfg.estimates_model_error(False)
+    assert DEFAULTS.model_error == 0.02 and not DEFAULTS.estimates_model_error(True)
     assert FitConfig(model_error="auto").estimates_model_error(False)
     assert not FitConfig(model_error=0.05).estimates_model_error(True)
     with pytest.raises(ValueError, match="model_error"):
@@ -439,7 +440,7 @@ def test_model_error_photo_estimates_for_8_bit_photos_and_keeps_2_percent_for_hd
     ldr = photo_from_array(code.astype(np.float32), hdr=False)
     rules = {}
     for name, photo in (("hdr", hdr), ("ldr", ldr)):
-        rep = F.fit_probe(photo, sphere=circle, uncertainty=False).report
+        rep = F.fit_probe(photo, sphere=circle, uncertainty=False, model_error="photo").report
         rules[name] = rep.noise["model_error_rule"]
     print(rules)
     assert rules["hdr"].startswith("fixed (a linear HDR photo)")

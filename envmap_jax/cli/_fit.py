@@ -286,10 +286,10 @@ def add_fit_parser(sub) -> None:
                    help="put the map in the world frame: the camera's orientation in degrees (R_y R_x R_z, "
                         "camera-to-world; a camera looking straight up is 0,90,0; docs/conventions.md)")
     s.add_argument("--report", default=None, metavar="F", help="JSON report of the fit")
-    s.add_argument("--model-error", default="photo",
-                   help="model error relative to the local maximum, added to the noise: photo (the default: estimated "
-                        "for an 8-bit photo, 0.02 for a linear HDR one), auto (estimated from the least-smoothed fit; "
-                        "the report says what and whether it was used) or a number")
+    s.add_argument("--model-error", default="0.02",
+                   help="model error relative to the local maximum, added to the noise: a number (default 0.02), "
+                        "auto (estimated from the least-smoothed fit; the report says what and whether it was used) "
+                        "or photo (auto for an 8-bit photo, 0.02 for a linear HDR one)")
     s.add_argument("--loss", default="auto", choices=["auto", "l2", "huber", "cauchy"],
                    help="data loss (auto: l2; a robust loss drops a sun's energy, and several views' photographers are masked)")
     s.add_argument("--prior-weight", default="auto", metavar="W",

@@ -63,8 +63,8 @@ class FitConfig:
 
     Data: ``model_error`` (relative to the local maximum, added to the noise; ``"auto"``:
     estimated from the least-smoothed fit at the face chosen, :mod:`.noise_level`;
-    ``"photo"``, the default: estimated for photos made from 8-bit codes (any input not a
-    linear float file), 0.02 for linear HDR photos; in either case
+    ``"photo"``: estimated for photos made from 8-bit codes (any input not a linear float
+    file), 0.02 for linear HDR photos; in either case
     :attr:`provisional_model_error` for the face search and for the paths that do not
     estimate it: several views, batches, the parametric model),
     ``spp`` (sub-pixel samples per side), ``margin`` (pixels inside the outline; None:
@@ -91,7 +91,7 @@ class FitConfig:
     face_criterion: Literal["gcv", "cap"] = "gcv"
     interpolation: InterpolationChoice = "auto"
     orthographic: Union[bool, None] = None
-    model_error: Union[float, Literal["auto", "photo"]] = "photo"
+    model_error: Union[float, Literal["auto", "photo"]] = 0.02
     spp: int = 2
     margin: Union[float, None] = None
     max_radius: int = 448
