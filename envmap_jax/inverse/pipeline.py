@@ -511,6 +511,8 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
     if merged is not None:
         details["brackets"] = merged.to_dict()
 
+    # model_error "auto", or "photo" on a photo made from 8-bit codes: estimated (cube model)
+    estimate = cfg.estimates_model_error(not all(ph.hdr for ph in loaded))
     if cfg.model == "sh":
         # The texel window of the noise model: the face of 8 pixels per texel.
         wface = choose_cube_size(int(pix.size), 8.0)
@@ -535,7 +537,7 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
         prob, start, floor_misfit, excess, level = search.problem, search.start, search.floor_misfit, None, None
         window = texel_window(loc.view.circle.r, face.size)
         used = False
-        if cfg.estimates_model_error(not all(ph.hdr for ph in loaded)):
+        if estimate:
             if start is None:
                 start = _least_smoothed(prob, cfg)
             level, est_data, est_prob = estimate_noise_level(loc.work, data, prob, start.faces, window)
@@ -589,7 +591,7 @@ def fit_probe(photos, config: FitConfig = DEFAULTS, *, sphere="auto", fov: float
                      estimate=level.to_dict(), estimate_used=False)
     else:
         noise.update(model_error=cfg.provisional_model_error,
-                     model_error_rule=("fixed (the parametric model)" if cfg.estimates_model_error(not all(ph.hdr for ph in loaded))
+                     model_error_rule=("fixed (the parametric model)" if estimate
                                        else "fixed (a linear HDR photo)" if cfg.model_error == "photo" else "given")
                      + f", relative to the local maximum over {window}x{window} pixels (3 texels)")
     report = FitReport(

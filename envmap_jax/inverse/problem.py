@@ -200,7 +200,7 @@ class Problem(NamedTuple):
 # arguments, not constants: XLA would otherwise fold the whole Laplacian at compile time.
 @jax.jit
 def _solve_args(prob: Problem, lam: Float[Array, ""], pairs: Int[Array, "E 2"], positive) -> SolveArgs:
-    ew = jnp.ones((pairs.shape[0], 3), jnp.float32) if prob.edge_w is None else prob.edge_w
+    ew = prob.edge_w  # Problem.args passes the weights as an array (ones for the plain prior)
     n = 6 * prob.size * prob.size
     # Diagonal of the weighted graph Laplacian: the sum of each texel's edge weights.
     deg = jax.ops.segment_sum(jnp.concatenate([ew, ew]), jnp.concatenate([pairs[:, 0], pairs[:, 1]]), num_segments=n)
