@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from envmap_jax.maps import cubemap as C
+from helpers import np_padded_faces64
 from envmap_jax.maps.cubemap import CubeMap
 
 # The OpenGL cube-map face selection table (OpenGL 4.6 spec, table 8.19), written out
@@ -274,3 +275,21 @@ def test_padded_cube_lookup_equals_cube_lookup_and_gradient():
     g1 = jax.grad(lambda f: C.lookup_cube(CubeMap(f), d).sum())(cube.faces)
     g2 = jax.grad(lambda f: C.lookup_cube(C.pad_cube(CubeMap(f)), d).sum())(cube.faces)
     np.testing.assert_allclose(g1, g2, atol=1e-6)
+
+
+@pytest.mark.parametrize("size", [1, 2, 3, 5, 8])
+def test_padded_faces_by_slices_equals_the_padding_tables(size):
+    # padded_faces assembles the border from the neighbours' edge rows and columns; the
+    # padding tables (_pad_tables, a gather per padded texel) are the definition.
+    faces = np.random.default_rng(size).normal(size=(6, size, size, 2))
+    got = np.asarray(C.padded_faces(jnp.asarray(faces, jnp.float32)), np.float64)
+    want = np_padded_faces64(faces).reshape(6, size + 2, size + 2, 2)
+    np.testing.assert_allclose(got, want, atol=1e-6)
+
+
+def test_padded_faces_program_holds_no_index_table():
+    # A gather with a constant index table would put 6 (S + 2)^2 indices (1 MB at face 256)
+    # into every program that pads a cube.
+    faces = jax.ShapeDtypeStruct((6, 256, 256, 3), jnp.float32)
+    text = jax.jit(C.padded_faces).lower(faces).as_text()
+    assert len(text) < 100_000, len(text)

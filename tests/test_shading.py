@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 from envmap_jax.errors import MaterialError
+from envmap_jax.lighting.split_specular import fis_first_level
+from envmap_jax.maps.cubemap import CubeMap, CubeMip, mipmap, pad_mip
 from envmap_jax.maps.latlong import LatLong
 from envmap_jax.maps.sphere import reflect
 from envmap_jax.render import camera as cam
@@ -273,3 +275,32 @@ def test_material_strings_parse():
     assert p.kind == "plastic" and float(p.roughness) == pytest.approx(0.1)
     assert parse_material("dielectric:1.5").fresnel == "dielectric"
     assert parse_material("conductor:1.2,3.4").fresnel == "conductor"
+
+
+@pytest.mark.parametrize("roughness,samples,base", [(0.3, 128, 512), (0.6, 64, 64), (0.9, 64, 64)])
+def test_fis_reads_no_level_finer_than_the_first_kept(roughness, samples, base):
+    # prefilter_split keeps the residual's chain from fis_first_level on: filtered
+    # importance sampling of the trimmed chain must equal that of the whole chain, down to
+    # grazing views (where the sample density, and so the finest level read, is highest).
+    # white noise: every level differs from the next
+    faces = np.random.default_rng(4).uniform(0.5, 1.5, size=(6, base, base, 3))
+    chain = mipmap(CubeMap(jnp.asarray(faces, jnp.float32)))
+    first = fis_first_level(roughness, samples, base)
+    assert first >= 1  # these roughnesses do drop levels
+    rng = np.random.default_rng(3)
+    n = rng.normal(size=(2000, 3))
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    v = rng.normal(size=(2000, 3))
+    v -= np.sum(v * n, -1, keepdims=True) * n
+    v /= np.linalg.norm(v, axis=-1, keepdims=True)
+    cos = np.linspace(1e-3, 1.0, 2000)[:, None]  # n.v from grazing to head-on
+    v = cos * n + np.sqrt(1.0 - cos**2) * v
+    gbuf = geo.GBuffer(jnp.zeros((2000, 3)), jnp.asarray(n, jnp.float32), jnp.asarray(v, jnp.float32),
+                       jnp.ones((2000,), bool), jnp.ones((2000,)), jnp.zeros((2000,), jnp.int32))
+    mat = parse_material(f"ggx:{roughness}")
+    full = sh.shade_ggx_fis(chain, gbuf, mat, samples)
+    trimmed = sh.shade_ggx_fis(pad_mip(CubeMip(chain.levels[first:])), gbuf, mat, samples)
+    np.testing.assert_allclose(np.asarray(trimmed), np.asarray(full), rtol=1e-5, atol=1e-6 * float(np.max(full)))
+    # and one more level dropped would change it
+    coarser = sh.shade_ggx_fis(pad_mip(CubeMip(chain.levels[first + 1:])), gbuf, mat, samples)
+    assert float(np.max(np.abs(np.asarray(coarser) - np.asarray(full)))) > 1e-3 * float(np.max(full))

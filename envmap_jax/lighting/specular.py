@@ -41,7 +41,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..maps import cubemap as _cube
-from ..maps.cubemap import CubeMap, CubeMip, mipmap
+from ..maps.cubemap import CubeMap, CubeMip, PaddedMip, lookup_lod, mipmap, pad_mip
 from ..maps.sphere import dot, frame, safe_normalize
 
 __all__ = [
@@ -119,28 +119,10 @@ def _lobe_weight(n_dot_l: np.ndarray, alpha: float, weight: str) -> np.ndarray:
     raise ValueError(f"unknown prefilter weight {weight!r}; use 'smith' or 'cosine'")
 
 
-def _mip_sampler(mip: CubeMip):
-    """A trilinear sampler ``f(dirs, lod)`` over a mip chain, padded tables built once."""
-    sizes = [lv.size for lv in mip.levels]
-    chans = mip.levels[0].channels
-    flats = [_cube.padded_faces(lv.faces).reshape(-1, chans) for lv in mip.levels]
-    offsets = np.cumsum([0] + [f.shape[0] for f in flats[:-1]]).astype(np.int32)
-    flat = jnp.concatenate(flats, axis=0)
-    nl = len(sizes)
-    size_tab = jnp.asarray(sizes, jnp.int32)
-    off_tab = jnp.asarray(offsets, jnp.int32)
-
-    def sample(dirs, lod):
-        face, s, t = _cube.face_st(dirs)
-        lod = jnp.clip(jnp.broadcast_to(lod, s.shape), 0.0, nl - 1.0)
-        l0 = jnp.clip(jnp.floor(lod), 0, max(nl - 2, 0)).astype(jnp.int32)
-        frac = (lod - l0.astype(lod.dtype))[..., None]
-        l1 = jnp.minimum(l0 + 1, nl - 1)
-        a = _cube.bilinear_flat(flat, face, s, t, size_tab[l0], off_tab[l0])
-        b = _cube.bilinear_flat(flat, face, s, t, size_tab[l1], off_tab[l1])
-        return a + frac * (b - a)
-
-    return sample
+def _mip_sampler(mip: CubeMip | PaddedMip):
+    """A trilinear sampler ``f(dirs, lod)`` over a mip chain, its padded table built once."""
+    table = mip if isinstance(mip, PaddedMip) else pad_mip(mip)
+    return functools.partial(lookup_lod, table)
 
 
 def _level_samples(roughness: float, samples: int, base_size: int, lod_bias: float, weight: str):
@@ -563,7 +545,8 @@ def _prefilter_rotated_faces(faces, roughness, size, samples, chunk, lod_bias):
     return (acc / jnp.maximum(wsum, 1e-30)[:, None]).reshape(6, size, size, chans)
 
 
-def mip_sampler(mip: CubeMip):
+def mip_sampler(mip: CubeMip | PaddedMip):
     """A trilinear sampler ``f(dirs (..., 3), lod (...)) -> (..., C)`` over ``mip``, with its
-    padded tables built once (use it inside loops rather than ``maps.lookup_lod``)."""
+    padded table built once (use it inside loops rather than ``maps.lookup_lod``; pass a
+    :class:`~envmap_jax.maps.cubemap.PaddedMip` to build it outside the program)."""
     return _mip_sampler(mip)

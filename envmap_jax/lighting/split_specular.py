@@ -26,7 +26,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..maps.convert import to_cube
-from ..maps.cubemap import CubeMap, CubeMip, mipmap
+from ..maps.cubemap import CubeMap, CubeMip, PaddedMip, mipmap, pad_mip
 from ..maps.latlong import LatLong
 from ..maps.sphere import dot, frame, safe_normalize
 from .lights import Lights
@@ -55,6 +55,7 @@ __all__ = [
     "SplitSpecular",
     "cap_points",
     "disc_point_count",
+    "fis_first_level",
     "shade_lights_ggx",
     "prefilter_split",
     "residual_face_size",
@@ -195,12 +196,14 @@ def residual_face_size(base: int, roughness: float, texels_per_lobe: float = 3.0
 
 class SplitSpecular(eqx.Module):
     """What glossy shading of one roughness needs: the :class:`LightSplit`, the residual as
-    a mip chain (``residual``, for filtered importance sampling at shading time) and,
+    padded mip chain (``residual``, a :class:`~envmap_jax.maps.cubemap.PaddedMip` for
+    filtered importance sampling at shading time, from the finest level it reads:
+    :func:`fis_first_level`) and,
     optionally, the residual prefiltered at that roughness (``prefiltered``, a one-level
     :class:`PrefilteredCube` for the split sum). A pytree, differentiable in both parts."""
 
     split: LightSplit
-    residual: CubeMip
+    residual: PaddedMip
     prefiltered: PrefilteredCube | None
     roughness: float = eqx.field(static=True)
     num_points: tuple = eqx.field(static=True)
@@ -216,7 +219,7 @@ class SplitSpecular(eqx.Module):
     def describe(self) -> dict:
         out = {"roughness": self.roughness, "points_per_light": self.num_points,
                "residual": "split_sum" if self.prefiltered is not None else "filtered_importance_sampling",
-               "residual_face_size": self.residual.levels[0].size, "residual_samples": self.num_samples}
+               "residual_face_size": self.residual.size, "residual_samples": self.num_samples}
         out.update(self.split.clusters.describe())
         return out
 
@@ -250,12 +253,32 @@ def _split_program(env, clusters):
     return split_lights(env, clusters)
 
 
+def fis_first_level(roughness: float, samples: int, base: int) -> int:
+    """The finest mip level of a face-``base`` chain that filtered importance sampling
+    (:func:`envmap_jax.render.shading.shade_ggx_fis`) reads at ``roughness`` with ``samples``.
+
+    A sample reads ``lod = 0.5 log2(Omega_s / Omega_0)``, ``Omega_s = 1 / (N pdf)``, with
+    ``pdf = G1(v) D(h) / (4 n.v) <= (2 / alpha) / (4 pi alpha^2)`` (``D <= 1 / (pi alpha^2)``,
+    ``G1(v) / n.v -> 2 / alpha`` at grazing view, its largest). Below the level of that
+    bound no sample of any shading point reads, so those levels need not be kept."""
+    alpha = max(float(roughness), 1e-3) ** 2
+    omega_min = 2.0 * math.pi * alpha**3 / max(int(samples), 1)
+    omega0 = 4.0 * math.pi / (6.0 * base * base)
+    lod = 0.5 * math.log2(omega_min / omega0)
+    first = 0
+    while first + 1 <= lod and base % (2 << first) == 0:
+        first += 1
+    return first
+
+
 @eqx.filter_jit
-def _residual_chain(residual, base: int):
-    # The residual as a cube and its mip chain, one program (the chain's levels would
-    # otherwise compile operation by operation).
+def _residual_chain(residual, base: int, first: int):
+    # The residual as a cube, and its mip chain from level ``first`` padded into one table:
+    # one program (the chain's levels would otherwise compile operation by operation), and
+    # the borders built here once rather than in every render.
     res = residual if isinstance(residual, CubeMap) else to_cube(residual, base)
-    return res, mipmap(res)
+    chain = mipmap(res)
+    return res, pad_mip(CubeMip(chain.levels[first:]))
 
 
 def prefilter_split(
@@ -314,11 +337,12 @@ def prefilter_split(
         shading = footprint_lights(env, clusters, footprint_per_axis(env.image.shape[0], lobe_width(roughness)))
         points = (1,) * shading.num_lights
     base = _cube_base_size(env) if base_size is None else int(base_size)
-    res, chain = _residual_chain(split.residual, base)
     pref = None
     if residual == "split_sum":
+        res, chain = _residual_chain(split.residual, base, 0)
         pref = prefilter_ggx_rotated(res, roughness, residual_face_size(res.size, roughness), samples or 32)
         nsamp = 0
     else:
         nsamp = int(samples or residual_sample_count(roughness))
+        _, chain = _residual_chain(split.residual, base, fis_first_level(roughness, nsamp, base))
     return SplitSpecular(split, chain, pref, roughness, points, nsamp, shading)

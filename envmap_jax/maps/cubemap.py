@@ -238,16 +238,65 @@ def _pad_tables(size: int):
     )
 
 
+@functools.lru_cache(maxsize=1)
+def _edge_strips() -> tuple[tuple[int, str, int, bool], ...]:
+    """For each face (6) and pad edge (top, bottom, left, right): the source face, whether
+    the strip is a row (else a column) of it, which one (first or last) and whether it
+    runs reversed. Read off :func:`_pad_tables` at a small size: the neighbour relation of
+    the faces does not depend on the size (tests check it against the tables at others)."""
+    size = 4
+    src = _pad_tables(size)[0]
+    k = np.arange(size)
+    edges = ((0, slice(1, size + 1)), (size + 1, slice(1, size + 1)), (slice(1, size + 1), 0),
+             (slice(1, size + 1), size + 1))
+    out = []
+    for f in range(6):
+        for sel in edges:
+            s = src[f][sel]
+            f2, i2, j2 = s // (size * size), (s // size) % size, s % size
+            if np.all(i2 == i2[0]):
+                out.append((int(f2[0]), True, bool(i2[0] == size - 1), bool(np.array_equal(j2, k[::-1]))))
+            else:
+                out.append((int(f2[0]), False, bool(j2[0] == size - 1), bool(np.array_equal(i2, k[::-1]))))
+    return tuple(out)
+
+
+def _strip_index(size: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(start, step)`` (24,) each: texel ``k`` of pad strip ``e = 4 face + edge`` is the
+    flat texel ``start[e] + step[e] k`` of the faces (:func:`_edge_strips`)."""
+    start, step = [], []
+    for f2, is_row, last, rev in _edge_strips():
+        fixed = size - 1 if last else 0
+        along = 1 if is_row else size  # the flat stride along a row / a column
+        first = (f2 * size + fixed) * size if is_row else f2 * size * size + fixed
+        start.append(first + (size - 1) * along if rev else first)
+        step.append(-along if rev else along)
+    return np.asarray(start, np.int32), np.asarray(step, np.int32)
+
+
 def padded_faces(faces: Float[Array, "6 S S C"]) -> Float[Array, "6 S+2 S+2 C"]:
-    """Faces with a one-texel seamless border (neighbour texels; corners = mean of three)."""
+    """Faces with a one-texel seamless border (neighbour texels; corners = mean of three).
+
+    The 24 border strips are the neighbouring faces' edge rows and columns
+    (:func:`_edge_strips`), gathered with indices computed in the program from two
+    24-entry tables, not read from a table of every padded texel: under ``jit`` that table
+    would be a constant of ``6 (S + 2)^2`` indices (6 MB at face 512), which slows the
+    program's compilation and fills its cache entry."""
     faces = jnp.asarray(faces)
     size, chans = faces.shape[1], faces.shape[3]
-    src, corners, corner_pos = _pad_tables(size)
-    flat = faces.reshape(6 * size * size, chans)
-    padded = flat[src.reshape(-1)]
-    corner_vals = padded[corners].mean(axis=1)
-    padded = padded.at[corner_pos].set(corner_vals, unique_indices=True)
-    return padded.reshape(6, size + 2, size + 2, chans)
+    start, step = _strip_index(size)
+    k = jnp.arange(size, dtype=jnp.int32)
+    idx = jnp.asarray(start)[:, None] + jnp.asarray(step)[:, None] * k[None, :]
+    strips = faces.reshape(6 * size * size, chans)[idx].reshape(6, 4, size, chans)
+    top, bottom, left, right = (strips[:, e] for e in range(4))
+    c00 = (faces[:, 0, 0] + top[:, 0] + left[:, 0]) / 3.0
+    c01 = (faces[:, 0, -1] + top[:, -1] + right[:, 0]) / 3.0
+    c10 = (faces[:, -1, 0] + bottom[:, 0] + left[:, -1]) / 3.0
+    c11 = (faces[:, -1, -1] + bottom[:, -1] + right[:, -1]) / 3.0
+    first = jnp.concatenate([c00[:, None], top, c01[:, None]], axis=1)
+    final = jnp.concatenate([c10[:, None], bottom, c11[:, None]], axis=1)
+    middle = jnp.concatenate([left[:, :, None], faces, right[:, :, None]], axis=2)
+    return jnp.concatenate([first[:, None], middle, final[:, None]], axis=1)
 
 
 # --------------------------------------------------------------------------------------
@@ -425,26 +474,58 @@ def mipmap(cube: CubeMap, levels: int | None = None) -> CubeMip:
     return CubeMip(tuple(out))
 
 
+class PaddedMip(eqx.Module):
+    """A mip chain with every level's seamless border built, as one table (:func:`pad_mip`).
+
+    ``flat``: (T, C), the padded levels' texels one after another; ``sizes`` and
+    ``offsets`` (static): each level's face size and first row. A trilinear lookup
+    (:func:`lookup_lod`) of a ``PaddedMip`` is two bilinear gathers from ``flat``; a
+    ``CubeMip`` would rebuild the borders at every call, inside every program that samples it.
+    """
+
+    flat: Float[Array, "T C"]
+    sizes: tuple[int, ...] = eqx.field(static=True)
+    offsets: tuple[int, ...] = eqx.field(static=True)
+
+    @property
+    def num_levels(self) -> int:
+        return len(self.sizes)
+
+    @property
+    def channels(self) -> int:
+        return int(self.flat.shape[-1])
+
+    @property
+    def size(self) -> int:
+        """The finest level's face size."""
+        return self.sizes[0]
+
+
+def pad_mip(mip: CubeMip) -> PaddedMip:
+    """``mip`` as a :class:`PaddedMip` (its levels padded by :func:`padded_faces`)."""
+    sizes = tuple(int(lv.size) for lv in mip.levels)
+    chans = mip.levels[0].channels
+    flats = [padded_faces(lv.faces).reshape(-1, chans) for lv in mip.levels]
+    offsets = tuple(int(o) for o in np.cumsum([0] + [f.shape[0] for f in flats[:-1]]))
+    return PaddedMip(jnp.concatenate(flats, axis=0), sizes, offsets)
+
+
 def lookup_lod(
-    mip: CubeMip, dirs: Float[Array, "... 3"], lod: Float[Array, "..."] | float
+    mip: CubeMip | PaddedMip, dirs: Float[Array, "... 3"], lod: Float[Array, "..."] | float
 ) -> Float[Array, "... C"]:
     """Trilinear lookup: bilinear (seamless) on levels floor(lod) and floor(lod)+1, blended.
 
     ``lod`` is clamped to [0, num_levels - 1]; lod 0 is the finest level.
     """
-    sizes = [lv.size for lv in mip.levels]
-    chans = mip.levels[0].channels
-    flats = [padded_faces(lv.faces).reshape(-1, chans) for lv in mip.levels]
-    offsets = np.cumsum([0] + [f.shape[0] for f in flats[:-1]]).astype(np.int32)
-    flat = jnp.concatenate(flats, axis=0)
+    table = mip if isinstance(mip, PaddedMip) else pad_mip(mip)
     face, s, t = face_st(dirs)
-    nl = len(sizes)
+    nl = table.num_levels
     lod = jnp.clip(jnp.broadcast_to(jnp.asarray(lod, s.dtype), s.shape), 0.0, nl - 1.0)
     l0 = jnp.clip(jnp.floor(lod), 0, max(nl - 2, 0)).astype(jnp.int32)
     frac = (lod - l0.astype(lod.dtype))[..., None]
-    size_tab = jnp.asarray(sizes, jnp.int32)
-    off_tab = jnp.asarray(offsets, jnp.int32)
+    size_tab = jnp.asarray(table.sizes, jnp.int32)
+    off_tab = jnp.asarray(table.offsets, jnp.int32)
     l1 = jnp.minimum(l0 + 1, nl - 1)
-    a = _bilinear_flat(flat, face, s, t, size_tab[l0], off_tab[l0])
-    b = _bilinear_flat(flat, face, s, t, size_tab[l1], off_tab[l1])
+    a = _bilinear_flat(table.flat, face, s, t, size_tab[l0], off_tab[l0])
+    b = _bilinear_flat(table.flat, face, s, t, size_tab[l1], off_tab[l1])
     return a + frac * (b - a)

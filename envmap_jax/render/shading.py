@@ -311,7 +311,8 @@ def shade_ggx_fis(
 
     The estimator of :func:`shade_ggx_reference` (visible normals, ``F(v.h) G1(l) L(l)``,
     so no ``n = v = R`` assumption and ``n . l <= 0`` contributes nothing), but each of the
-    ``num_samples`` samples reads the mip chain ``mip`` (a ``CubeMip``) at the level whose
+    ``num_samples`` samples reads the mip chain ``mip`` (a ``CubeMip``, or a ``PaddedMip``
+    whose borders are already built) at the level whose
     texel solid angle matches the sample's, ``lod = 0.5 log2(Omega_s / Omega_0) + lod_bias``,
     ``Omega_s = 1 / (N pdf(l))``, ``pdf(l) = G1(v) D(h) / (4 n.v)``, ``Omega_0`` the finest
     texel's. The Hammersley points are Cranley-Patterson shifted per shading point (by
@@ -328,7 +329,7 @@ def shade_ggx_fis(
     alpha = material.roughness * material.roughness
     a2 = alpha * alpha
     sample = _spec.mip_sampler(mip)
-    size0 = mip.levels[0].size
+    size0 = mip.size if isinstance(mip, _cm.PaddedMip) else mip.levels[0].size
     omega0 = 4.0 * _math.pi / (6.0 * size0 * size0)
     nv = jnp.clip(v_local[..., 2], 1e-4, 1.0)
     g1v = smith_g1(nv, alpha)
@@ -347,7 +348,7 @@ def shade_ggx_fis(
         l_world = l_local[..., 0:1] * t + l_local[..., 1:2] * b + l_local[..., 2:3] * n
         return acc + weight * sample(l_world, jnp.maximum(lod, 0.0)), None
 
-    chans = mip.levels[0].channels
+    chans = mip.channels if isinstance(mip, _cm.PaddedMip) else mip.levels[0].channels
     acc, _ = _jax.lax.scan(body, jnp.zeros(batch + (chans,), n.dtype), base)
     return acc / num_samples * _front(gbuf)
 
