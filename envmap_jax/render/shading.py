@@ -216,13 +216,10 @@ def smith_g1(cos: Float[Array, "..."], alpha) -> Float[Array, "..."]:
     return jnp.where(ok, 2.0 * c / jnp.where(ok, den, 1.0), 0.0)
 
 
-def sample_ggx_vndf(v_local: Float[Array, "... 3"], alpha, u: Float[Array, "... 2"]) -> Float[Array, "... 3"]:
-    """A microfacet normal drawn from GGX's distribution of visible normals (Heitz 2018).
-
-    ``v_local``: the view direction in the local frame (normal = +Z), ``u`` uniform in
-    [0, 1)^2. The density of ``h`` is ``G1(v) max(0, v.h) D(h) / (n . v)``. At ``alpha = 0``
-    it returns +Z exactly, so the GGX paths reduce to the mirror.
-    """
+def vndf_frame(v_local: Float[Array, "... 3"], alpha):
+    """The part of :func:`sample_ggx_vndf` that depends on the view only: the stretched
+    view ``vh``, its orthonormal frame ``t1, t2`` and the blend ``s = (1 + vh_z) / 2``
+    (hoisted out of a loop over samples)."""
     alpha = jnp.asarray(alpha)
     vh = _safe_normalize(jnp.stack([alpha * v_local[..., 0], alpha * v_local[..., 1], v_local[..., 2]], -1))
     lensq = vh[..., 0] ** 2 + vh[..., 1] ** 2
@@ -231,15 +228,31 @@ def sample_ggx_vndf(v_local: Float[Array, "... 3"], alpha, u: Float[Array, "... 
     t1 = jnp.where(has[..., None], jnp.stack([-vh[..., 1] * inv, vh[..., 0] * inv, jnp.zeros_like(inv)], -1),
                    jnp.array([1.0, 0.0, 0.0], vh.dtype))
     t2 = jnp.cross(vh, t1)
-    rad = safe_sqrt(u[..., 0])
-    phi = 2.0 * _math.pi * u[..., 1]
-    p1 = rad * jnp.cos(phi)
-    p2 = rad * jnp.sin(phi)
-    s = 0.5 * (1.0 + vh[..., 2])
-    p2 = (1.0 - s) * safe_sqrt(1.0 - p1 * p1) + s * p2
+    return vh, t1, t2, 0.5 * (1.0 + vh[..., 2])
+
+
+def vndf_from_frame(frame, alpha, rad, cos_phi, sin_phi) -> Float[Array, "... 3"]:
+    """The microfacet normal of :func:`sample_ggx_vndf` from its view frame
+    (:func:`vndf_frame`) and the disc point ``rad (cos phi, sin phi)``,
+    ``rad = sqrt(u_0)``, ``phi = 2 pi u_1``."""
+    vh, t1, t2, s = frame
+    alpha = jnp.asarray(alpha)
+    p1 = rad * cos_phi
+    p2 = (1.0 - s) * safe_sqrt(1.0 - p1 * p1) + s * (rad * sin_phi)
     p3 = safe_sqrt(1.0 - p1 * p1 - p2 * p2)
     nh = p1[..., None] * t1 + p2[..., None] * t2 + p3[..., None] * vh
     return _safe_normalize(jnp.stack([alpha * nh[..., 0], alpha * nh[..., 1], jnp.maximum(nh[..., 2], 0.0)], -1))
+
+
+def sample_ggx_vndf(v_local: Float[Array, "... 3"], alpha, u: Float[Array, "... 2"]) -> Float[Array, "... 3"]:
+    """A microfacet normal drawn from GGX's distribution of visible normals (Heitz 2018).
+
+    ``v_local``: the view direction in the local frame (normal = +Z), ``u`` uniform in
+    [0, 1)^2. The density of ``h`` is ``G1(v) max(0, v.h) D(h) / (n . v)``. At ``alpha = 0``
+    it returns +Z exactly, so the GGX paths reduce to the mirror.
+    """
+    phi = 2.0 * _math.pi * u[..., 1]
+    return vndf_from_frame(vndf_frame(v_local, alpha), alpha, safe_sqrt(u[..., 0]), jnp.cos(phi), jnp.sin(phi))
 
 
 def hammersley(n: int) -> _np.ndarray:
@@ -323,7 +336,7 @@ def shade_ggx_fis(
     t, b = _frame(n)
     v_local = jnp.stack([_dot(v, t), _dot(v, b), _dot(v, n)], -1)
     batch = n.shape[:-1]
-    base = jnp.asarray(hammersley(num_samples), n.dtype)
+    base = hammersley(num_samples)
     key = _jax.random.PRNGKey(0) if key is None else key
     shift = _jax.random.uniform(key, batch + (2,), n.dtype)
     alpha = material.roughness * material.roughness
@@ -333,10 +346,16 @@ def shade_ggx_fis(
     omega0 = 4.0 * _math.pi / (6.0 * size0 * size0)
     nv = jnp.clip(v_local[..., 2], 1e-4, 1.0)
     g1v = smith_g1(nv, alpha)
+    vframe = vndf_frame(v_local, alpha)  # per shading point, not per sample
+    # The azimuth is periodic, so its Cranley-Patterson shift is a rotation: each sample's
+    # (cos, sin) turned by the point's own angle, without a cos and sin per sample.
+    cs, ss = jnp.cos(2.0 * _math.pi * shift[..., 1]), jnp.sin(2.0 * _math.pi * shift[..., 1])
+    pts = jnp.asarray(_np.stack([base[:, 0], _np.cos(2.0 * _np.pi * base[:, 1]), _np.sin(2.0 * _np.pi * base[:, 1])], -1),
+                      n.dtype)
 
     def body(acc, pt):
-        u = jnp.mod(pt + shift, 1.0)
-        h = sample_ggx_vndf(v_local, alpha, u)
+        rad = safe_sqrt(jnp.mod(pt[0] + shift[..., 0], 1.0))
+        h = vndf_from_frame(vframe, alpha, rad, pt[1] * cs - pt[2] * ss, pt[2] * cs + pt[1] * ss)
         vdoth = _dot(v_local, h)
         l_local = 2.0 * vdoth[..., None] * h - v_local
         weight = fresnel(material, vdoth) * smith_g1(l_local[..., 2], alpha)[..., None]
@@ -349,7 +368,7 @@ def shade_ggx_fis(
         return acc + weight * sample(l_world, jnp.maximum(lod, 0.0)), None
 
     chans = mip.channels if isinstance(mip, _cm.PaddedMip) else mip.levels[0].channels
-    acc, _ = _jax.lax.scan(body, jnp.zeros(batch + (chans,), n.dtype), base)
+    acc, _ = _jax.lax.scan(body, jnp.zeros(batch + (chans,), n.dtype), pts)
     return acc / num_samples * _front(gbuf)
 
 
