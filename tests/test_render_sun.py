@@ -29,9 +29,10 @@ from envmap_jax.render.render import render  # noqa: E402
 
 CI_CASES = [("procedural", "behind", 0.6), ("rooitou", "front", 0.3)]
 GRID = [(s, p, r) for s in ("procedural", "rooitou") for p in ss.SUN_PLACES for r in (0.1, 0.3, 0.6)]
-# The residual's samples are the default's (residual_sample_count: 256 / 128 / 64 at r = 0.1 /
-# 0.3 / 0.6). Measured on the grid at those counts (mean / p99): worst rooitou, sun behind,
-# r = 0.3 (1.16 % / 9.86 %); at r = 0.1 (256) 0.66-0.85 % / 4.96-6.53 % on rooitou.
+# The residual's samples are the default's (residual_sample_count: N = 256 / 128 / 64 at r =
+# 0.1 / 0.3 / 0.6; at these 4 spp each sub-pixel point takes a run of N / 2 of one Sobol set).
+# Measured on the grid (mean / p99): worst rooitou, sun behind, r = 0.3 (0.94 % / 8.09 %);
+# at r = 0.1 0.57-0.75 % / 4.66-6.07 % on rooitou.
 
 
 def _check(scene, place, roughness):
@@ -54,8 +55,8 @@ def _check(scene, place, roughness):
 @pytest.mark.parametrize("scene,place,roughness", CI_CASES)
 def test_glossy_sun_sphere_matches_mitsuba(scene, place, roughness):
     mean, p99 = _check(scene, place, roughness)
-    # Measured (AMD EPYC, llvm_ad_rgb references): procedural behind 0.6: 0.39 % / 2.3 %;
-    # rooitou front 0.3: 0.49 % / 2.4 %.
+    # Measured (AMD EPYC, llvm_ad_rgb references): procedural behind 0.6: 1.02 % / 4.73 %;
+    # rooitou front 0.3: 0.90 % / 6.29 %.
     assert mean <= 0.02 and p99 <= 0.10, (mean, p99)
 
 

@@ -8,8 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import envmap_jax.maps.procedural as pr
 from envmap_jax.errors import MaterialError
 from envmap_jax.lighting.split_specular import fis_first_level
+from envmap_jax.maps.convert import to_cube
 from envmap_jax.maps.cubemap import CubeMap, CubeMip, mipmap, pad_mip
 from envmap_jax.maps.latlong import LatLong
 from envmap_jax.maps.sphere import reflect
@@ -304,3 +306,44 @@ def test_fis_reads_no_level_finer_than_the_first_kept(roughness, samples, base):
     # and one more level dropped would change it
     coarser = sh.shade_ggx_fis(pad_mip(CubeMip(chain.levels[first + 1:])), gbuf, mat, samples)
     assert float(np.max(np.abs(np.asarray(coarser) - np.asarray(full)))) > 1e-3 * float(np.max(full))
+
+
+@pytest.mark.parametrize("m", [1, 2, 3, 4, 6])
+def test_sobol02_runs_are_nets(m):
+    # Each run of 2^m consecutive points (starting at a multiple of 2^m) has exactly one point
+    # in every elementary interval [a 2^-i, (a + 1) 2^-i) x [b 2^-(m-i), (b + 1) 2^-(m-i)).
+    pts = sh.sobol02(4 << m)
+    for run in pts.reshape(4, 1 << m, 2):
+        for i in range(m + 1):
+            cells = (np.floor(run[:, 0] * 2**i) * 2 ** (m - i) + np.floor(run[:, 1] * 2 ** (m - i))).astype(int)
+            assert sorted(cells) == list(range(1 << m)), (m, i)
+
+
+def test_fis_sub_pixel_samples_share_one_point_set():
+    # Four sub-pixel points of N / 2 samples each, runs of one Sobol set with one shift,
+    # against one point of N Hammersley samples (half the work per point): as close to the
+    # reference (8192 samples, no filtering) on average. Measured mean relative error:
+    # r = 0.3: 1.3 % vs 2.0 %; r = 0.6: 2.1 % vs 2.5 %.
+    cube = to_cube(pr.procedural_sky(32, "latlong", sky=pr.default_sky(sun_radiance=1.0)), 32)
+    chain = pad_mip(mipmap(cube))
+    num = 500
+    rng = np.random.default_rng(0)
+    n = rng.normal(size=(num, 3))
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    v = rng.normal(size=(num, 3))
+    v -= np.sum(v * n, -1, keepdims=True) * n
+    v /= np.linalg.norm(v, axis=-1, keepdims=True)
+    cos = np.linspace(0.05, 1.0, num)[:, None]
+    v = cos * n + np.sqrt(1.0 - cos**2) * v
+    gbuf = geo.GBuffer(jnp.zeros((num, 3)), jnp.asarray(n, jnp.float32), jnp.asarray(v, jnp.float32),
+                       jnp.ones((num,), bool), jnp.ones((num,)), jnp.zeros((num,), jnp.int32))
+    key = jax.random.PRNGKey(5)
+    for roughness in (0.3, 0.6):
+        mat = parse_material(f"ggx:{roughness}")
+        ref = np.asarray(sh.shade_ggx_reference(cube, gbuf, mat, num_samples=8192), np.float64)
+        one = np.asarray(sh.shade_ggx_fis(chain, gbuf, mat, 64), np.float64)
+        four = np.mean([np.asarray(sh.shade_ggx_fis(chain, gbuf, mat, 64, sh.PixelSamples(key, key, jnp.asarray(j), 4)),
+                                   np.float64) for j in range(4)], axis=0)
+        err_one = float(np.mean(np.abs(one - ref) / ref))
+        err_four = float(np.mean(np.abs(four - ref) / ref))
+        assert err_four <= err_one and err_four < 0.03, (roughness, err_four, err_one)

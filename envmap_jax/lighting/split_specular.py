@@ -234,14 +234,16 @@ def _cube_base_size(env) -> int:
 
 
 def residual_sample_count(roughness: float) -> int:
-    """Filtered importance samples per shading point for the residual: 256 below
-    perceptual roughness 0.2, 128 below 0.5, 64 above.
+    """Filtered importance samples ``N`` for the residual: 256 below perceptual roughness
+    0.2, 128 below 0.5, 64 above. A pixel shaded at one point takes ``N``; at ``spp``
+    sub-pixel points each takes ``N / 2^floor(log2(spp) / 2)`` of one Sobol point set
+    (:func:`envmap_jax.render.shading.shade_ggx_fis`): ``N / 2`` at 4 spp.
 
     The error falls about as 1 / samples, and a narrow lobe needs more of them where the
     residual keeps a sun's glow: these are the fewest of (64, 128, 256) that keep a 64^2
-    sphere within 2 % mean and 10 % 99th-percentile error of Mitsuba 3 under a real sun
-    (tests/test_render_sun.py; measured at r = 0.1, 0.3, 0.45 and 0.6, the bounds between).
-    The shading cost is proportional: pass ``samples=`` to trade error for time."""
+    sphere at 4 spp within 2 % mean and 10 % 99th-percentile error of Mitsuba 3 under a
+    real sun (tests/test_render_sun.py; measured at r = 0.1, 0.3, 0.45 and 0.6, the bounds
+    between). The shading cost is proportional: pass ``samples=`` to trade error for time."""
     r = float(roughness)
     return 256 if r < 0.2 else (128 if r < 0.5 else 64)
 
@@ -301,7 +303,7 @@ def prefilter_split(
             shading time: no ``n = v = R`` assumption) or ``"split_sum"`` (the residual
             prefiltered at low resolution with points rotated per texel, then the
             split-sum table).
-        samples: samples per shading point (``"fis"``, default :func:`residual_sample_count`)
+        samples: ``N`` of :func:`residual_sample_count` (``"fis"``, its default)
             or per texel (``"split_sum"``, default 32).
         clusters: found outside jit, makes this jit/grad-able in ``env`` (used as given:
             no wide sources returned, no core taken).
@@ -344,5 +346,7 @@ def prefilter_split(
         nsamp = 0
     else:
         nsamp = int(samples or residual_sample_count(roughness))
-        _, chain = _residual_chain(split.residual, base, fis_first_level(roughness, nsamp, base))
+        # A pixel's sub-samples together read as many as 4 N samples' lods (16 per pixel:
+        # shade_ggx_fis): keep the levels those read.
+        _, chain = _residual_chain(split.residual, base, fis_first_level(roughness, 4 * nsamp, base))
     return SplitSpecular(split, chain, pref, roughness, points, nsamp, shading)

@@ -89,35 +89,42 @@ def _shade_slice(env, gbuf, material, opts, sample_key):
 @eqx.filter_jit
 def _render_sphere(env, sphere, material, camera, width, height, spp, key, opts):
     x, y = _sample_rays(camera, width, height, spp, key)
-    keys = jax.random.split(jax.random.PRNGKey(1) if key is None else key, spp)
+    keys, pixel_key = _sample_keys(key, spp)
 
     def body(acc, inputs):
-        xs, ys, k = inputs
+        xs, ys, k, j = inputs
         o, d = _cam.rays_from_raster(camera, xs, ys, width, height)
         gbuf = _geo.intersect_sphere(o, d, sphere.center, sphere.radius)
-        return acc + _shade_slice(env, gbuf, material, opts, k), None
+        return acc + _shade_slice(env, gbuf, material, opts, _sh.PixelSamples(k, pixel_key, j, spp)), None
 
     chans = _env_channels(env)
     acc0 = jnp.zeros((height, width, chans), jnp.float32)
-    acc, _ = jax.lax.scan(body, acc0, (jnp.moveaxis(x, -1, 0), jnp.moveaxis(y, -1, 0), keys))
+    acc, _ = jax.lax.scan(body, acc0, (jnp.moveaxis(x, -1, 0), jnp.moveaxis(y, -1, 0), keys, jnp.arange(spp)))
     return acc / spp
+
+
+def _sample_keys(key, spp: int):
+    """Each sub-pixel sample's random key (as before: ``split(key, spp)``) and the key its
+    pixel's samples share (:class:`~.shading.PixelSamples`)."""
+    base = jax.random.PRNGKey(1) if key is None else key
+    return jax.random.split(base, spp), jax.random.fold_in(base, spp)
 
 
 @eqx.filter_jit
 def _render_mesh_shading(env, mesh_arrays, material, origins, directions, face, bary, key, smooth, opts):
     spp = face.shape[-1]
-    keys = jax.random.split(jax.random.PRNGKey(1) if key is None else key, spp)
+    keys, pixel_key = _sample_keys(key, spp)
     mesh = mesh_arrays
 
     def body(acc, inputs):
-        o, d, f, b, k = inputs
+        o, d, f, b, k, j = inputs
         gbuf = _geo.shade_points_on_mesh(mesh, f, b, o, d, smooth=smooth)
-        return acc + _shade_slice(env, gbuf, material, opts, k), None
+        return acc + _shade_slice(env, gbuf, material, opts, _sh.PixelSamples(k, pixel_key, j, spp)), None
 
     h, w = face.shape[:2]
     acc0 = jnp.zeros((h, w, _env_channels(env)), jnp.float32)
     mv = lambda a: jnp.moveaxis(a, 2, 0)
-    acc, _ = jax.lax.scan(body, acc0, (mv(origins), mv(directions), mv(face), mv(bary), keys))
+    acc, _ = jax.lax.scan(body, acc0, (mv(origins), mv(directions), mv(face), mv(bary), keys, jnp.arange(spp)))
     return acc / spp
 
 

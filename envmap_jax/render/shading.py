@@ -19,6 +19,7 @@ compared against Mitsuba use the very same constants.
 from __future__ import annotations
 
 import math as _math
+from typing import NamedTuple
 
 import jax as _jax
 import jax.numpy as jnp
@@ -261,6 +262,22 @@ def hammersley(n: int) -> _np.ndarray:
     return _np.stack([(k + 0.5) / n, radical_inverse_base2(k)], axis=-1)
 
 
+def sobol02(n: int) -> _np.ndarray:
+    """The first ``n`` points of the 2-D Sobol (0, 2)-sequence in base 2: ``(radical_inverse_2(k),
+    y_k)``, ``y_k`` the XOR of the direction numbers ``v_i = v_{i-1} xor (v_{i-1} >> 1)``
+    (``v_1 = 1/2``) over the set bits of ``k``. Every run of ``2^m`` consecutive points
+    starting at a multiple of ``2^m`` is a (0, m, 2)-net: one point in each of the ``2^m``
+    elementary intervals of every shape, so a pixel's sub-samples can each take one run
+    and still, all together, form the net of their union (:func:`shade_ggx_fis`)."""
+    k = _np.arange(n, dtype=_np.uint64)
+    y = _np.zeros(n, _np.uint64)
+    v = _np.uint64(1 << 31)
+    for i in range(max(int(n - 1).bit_length(), 1)):
+        y ^= _np.where((k >> _np.uint64(i)) & _np.uint64(1), v, _np.uint64(0))
+        v = v ^ (v >> _np.uint64(1))
+    return _np.stack([radical_inverse_base2(k.astype(_np.int64)), y.astype(_np.float64) / 2.0**32], axis=-1)
+
+
 def shade_ggx_reference(
     env,
     gbuf,
@@ -312,6 +329,24 @@ def shade_ggx_reference(
     return acc / total * _front(gbuf)
 
 
+class PixelSamples(NamedTuple):
+    """Which of a pixel's ``count`` sub-pixel shading points this is (``index``, traced
+    in the renderer's loop), with the sub-sample's own random ``key`` and the ``pixel_key``
+    its pixel shares. Passed as the ``key`` of the shading functions: the reference path
+    draws from ``key``; filtered importance sampling splits one point set of the pixel
+    between its sub-samples (:func:`shade_ggx_fis`)."""
+
+    key: _jax.Array
+    pixel_key: _jax.Array
+    index: _jax.Array
+    count: int
+
+
+def _own_key(key):
+    """The random key of one shading point (a :class:`PixelSamples`' own, or ``key``)."""
+    return key.key if isinstance(key, PixelSamples) else key
+
+
 def shade_ggx_fis(
     mip,
     gbuf,
@@ -330,14 +365,27 @@ def shade_ggx_fis(
     ``Omega_s = 1 / (N pdf(l))``, ``pdf(l) = G1(v) D(h) / (4 n.v)``, ``Omega_0`` the finest
     texel's. The Hammersley points are Cranley-Patterson shifted per shading point (by
     ``key``, default a fixed key), so what error remains is noise, not a pattern.
+    With ``key`` a :class:`PixelSamples` (the renderer's ``count`` sub-pixel samples), the
+    points are those of the 2-D Sobol (0, 2)-sequence (:func:`sobol02`), shifted once per
+    pixel: each shading point takes its own run of ``m = N / 2^floor(log2(count) / 2)``
+    consecutive points (``N / 2`` at 4 samples per pixel, ``N / 4`` at 16), a net by
+    itself, and the pixel's ``count m`` points together form a finer one; the lod is that
+    of the pixel's ``count m`` samples. Where the sub-samples see the same lobe, they
+    stratify it as ``count m`` points; where they do not, each still has a net of ``m``.
     Differentiable in the map, roughness and Fresnel.
     """
     n, v = gbuf.normal, gbuf.view
     t, b = _frame(n)
     v_local = jnp.stack([_dot(v, t), _dot(v, b), _dot(v, n)], -1)
     batch = n.shape[:-1]
-    base = hammersley(num_samples)
-    key = _jax.random.PRNGKey(0) if key is None else key
+    count = key.count if isinstance(key, PixelSamples) else 1
+    per_point = max(1, int(num_samples) >> (max(count.bit_length() - 1, 0) // 2))
+    num_samples = per_point * count
+    base = hammersley(num_samples) if count == 1 else sobol02(num_samples)
+    if isinstance(key, PixelSamples):
+        key, part = key.pixel_key, key.index
+    else:
+        key, part = (_jax.random.PRNGKey(0) if key is None else key), 0
     shift = _jax.random.uniform(key, batch + (2,), n.dtype)
     alpha = material.roughness * material.roughness
     a2 = alpha * alpha
@@ -352,6 +400,8 @@ def shade_ggx_fis(
     cs, ss = jnp.cos(2.0 * _math.pi * shift[..., 1]), jnp.sin(2.0 * _math.pi * shift[..., 1])
     pts = jnp.asarray(_np.stack([base[:, 0], _np.cos(2.0 * _np.pi * base[:, 1]), _np.sin(2.0 * _np.pi * base[:, 1])], -1),
                       n.dtype)
+    # This shading point's share of the set: the part-th run of per_point consecutive points.
+    pts = jnp.take(pts.reshape(count, per_point, 3), part, axis=0)
 
     def body(acc, pt):
         rad = safe_sqrt(jnp.mod(pt[0] + shift[..., 0], 1.0))
@@ -369,7 +419,7 @@ def shade_ggx_fis(
 
     chans = mip.channels if isinstance(mip, _cm.PaddedMip) else mip.levels[0].channels
     acc, _ = _jax.lax.scan(body, jnp.zeros(batch + (chans,), n.dtype), pts)
-    return acc / num_samples * _front(gbuf)
+    return acc / per_point * _front(gbuf)
 
 
 def _to_cube(env, size: int | None = None):
@@ -542,7 +592,7 @@ def shade_specular(env, gbuf, material, method, num_samples, key, prefiltered, f
     if method == "mirror" or (method in ("fast", "reference") and is_concrete_zero(material.roughness)):
         return shade_mirror(env, gbuf, material, filter)
     if method == "reference":
-        return shade_ggx_reference(env, gbuf, material, num_samples, key, filter=filter)
+        return shade_ggx_reference(env, gbuf, material, num_samples, _own_key(key), filter=filter)
     if method == "fast":
         return shade_ggx_split_sum(env, gbuf, material, prefiltered, key=key)
     raise ValueError(f"unknown shading method {method!r}; use 'fast', 'reference' or 'mirror'")
