@@ -293,3 +293,17 @@ def test_padded_faces_program_holds_no_index_table():
     faces = jax.ShapeDtypeStruct((6, 256, 256, 3), jnp.float32)
     text = jax.jit(C.padded_faces).lower(faces).as_text()
     assert len(text) < 100_000, len(text)
+
+
+def test_mipmap_program_holds_one_quarter_face_of_weights():
+    # The solid-angle weights of the 2x2 reduction enter as a quarter of one face, mirrored
+    # (the faces share them, and each is symmetric): not six faces of constants, which at
+    # face 256 would be 393k numbers (several MB of program text).
+    faces = jax.ShapeDtypeStruct((6, 256, 256, 3), jnp.float32)
+    text = jax.jit(lambda f: C.mipmap(CubeMap(f)).levels[-1].faces).lower(faces).as_text()
+    assert len(text) < 400_000, len(text)  # measured 187 kB
+    cube = _random_cube(8, seed=3)
+    w = np.asarray(C.texel_solid_angles(8), np.float64)[..., None]
+    want = (np.asarray(cube.faces, np.float64) * w).reshape(6, 4, 2, 4, 2, 3).sum(axis=(2, 4)) / \
+        w.reshape(6, 4, 2, 4, 2, 1).sum(axis=(2, 4))
+    np.testing.assert_allclose(np.asarray(C.downsample_cube(cube).faces), want, rtol=1e-6)

@@ -34,6 +34,8 @@ differentiable in the map (lights and residual both).
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -296,14 +298,21 @@ def footprint_lights(env: LatLong, clusters: LightClusters, per_axis: int = 4) -
     u = (cols[:, None] + 0.5 + ox.reshape(1, -1)) / w
     v = np.clip((rows[:, None] + 0.5 + oy.reshape(1, -1)) / h, 1e-6, 1.0 - 1e-6)
     dirs = _ll_uv_to_dir(np.mod(u, 1.0), v)  # (M, S^2, 3)
-    v_t = values[jnp.asarray(idx)]
-    lum = luminance(v_t)
-    t = jnp.asarray(clusters.threshold, dtype)
-    frac = jnp.where(lum > t, 1.0 - t / jnp.where(lum > t, lum, 1.0), 0.0)
-    power = v_t * frac[:, None] * jnp.asarray(omega_np[idx], dtype)[:, None] / off.size**2
     n = dirs.shape[0] * dirs.shape[1]
-    power = jnp.broadcast_to(power[:, None, :], (idx.size, off.size**2, chans)).reshape(n, chans)
+    power = _footprint_power(values, jnp.asarray(idx, jnp.int32), jnp.asarray(omega_np[idx], dtype),
+                             jnp.asarray(clusters.threshold, dtype), int(off.size**2))
     return Lights(jnp.asarray(dirs.reshape(n, 3), dtype), power, jnp.zeros((n,), dtype))
+
+
+@functools.partial(jax.jit, static_argnums=(4,))
+def _footprint_power(values, idx, omega, threshold, points: int):
+    # One program (run eagerly, these few operations would each compile on their own).
+    v_t = values[idx]
+    lum = luminance(v_t)
+    frac = jnp.where(lum > threshold, 1.0 - threshold / jnp.where(lum > threshold, lum, 1.0), 0.0)
+    power = v_t * frac[:, None] * omega[:, None] / points
+    chans = values.shape[-1]
+    return jnp.broadcast_to(power[:, None, :], (idx.shape[0], points, chans)).reshape(-1, chans)
 
 
 def _ll_uv_to_dir(u, v):

@@ -188,6 +188,15 @@ face_point = _face_point  # point on the cube for (face, sc, tc), numpy or jax (
 area_element = _area_element  # atan(xy / sqrt(x^2 + y^2 + 1)): solid angle of [0,x]x[0,y] on z = 1
 
 
+def _face_solid_angles(size: int, dtype=jnp.float32) -> Float[Array, "S S"]:
+    """The exact texel solid angles of one face (all six are the same), for an even ``size``,
+    from its top-left quadrant mirrored (the face is symmetric about both axes): inside a
+    program the constant is a quarter face, not the six faces (6 MB at face 512)."""
+    q = jnp.asarray(_solid_angles_np(size)[0, : size // 2, : size // 2], dtype)
+    top = jnp.concatenate([q, q[:, ::-1]], axis=1)
+    return jnp.concatenate([top, top[::-1]], axis=0)
+
+
 def texel_solid_angles(size: int, dtype=jnp.float32) -> Float[Array, "6 S S"]:
     """Exact solid angle (steradians) of every texel; they sum to 4 pi."""
     return jnp.asarray(_solid_angles_np(size), dtype=dtype)
@@ -457,10 +466,10 @@ def downsample_cube(cube: CubeMap) -> CubeMap:
     size = faces.shape[1]
     if size % 2:
         raise ValueError(f"cannot halve a cube map of odd face size {size}")
-    w = texel_solid_angles(size, faces.dtype)[..., None]
+    w = _face_solid_angles(size, faces.dtype)[None, ..., None]  # the same on every face
     h = size // 2
     num = (faces * w).reshape(6, h, 2, h, 2, -1).sum(axis=(2, 4))
-    den = w.reshape(6, h, 2, h, 2, 1).sum(axis=(2, 4))
+    den = w.reshape(1, h, 2, h, 2, 1).sum(axis=(2, 4))
     return CubeMap(num / den)
 
 
