@@ -15,6 +15,7 @@ from envmap_jax.lighting.split import (
     find_light_clusters,
     footprint_lights,
     footprint_per_axis,
+    pad_clusters,
     split_env,
     split_lights,
 )
@@ -188,3 +189,19 @@ def test_a_narrow_lobe_shades_only_the_lights_core():
     per_axis = footprint_per_axis(128, lobe_width(0.1))
     assert pre.lights.num_lights == info["core_texels"] * per_axis ** 2
     assert info["core_texels"] <= int(find_light_clusters(env).texels.shape[0]) - 40  # the glow's 48 texels left
+
+
+def test_padded_clusters_split_as_the_clusters_do():
+    # pad_clusters lets clusters of one map share one compiled split: the padding entries
+    # (texel 0, label num_lights) must add no light and take nothing from the residual.
+    env = _glow_sky(64)
+    clusters = find_light_clusters(env)
+    core = core_clusters(env, clusters, 1e-3)
+    assert int(core.texels.shape[0]) < int(clusters.texels.shape[0])
+    a = split_lights(env, core)
+    b = split_lights(env, pad_clusters(core, int(clusters.texels.shape[0])))
+    for x, y in ((a.lights.intensities, b.lights.intensities), (a.lights.directions, b.lights.directions),
+                 (a.lights.angular_radius, b.lights.angular_radius), (a.residual.image, b.residual.image)):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="cannot pad"):
+        pad_clusters(clusters, 3)

@@ -49,7 +49,7 @@ from .lights import Lights, luminance
 from .quadrature import env_texels, map_layout, texel_angular_size, texel_geometry
 
 __all__ = ["LightClusters", "LightSplit", "find_light_clusters", "split_lights", "split_env", "select_clusters",
-           "core_clusters", "footprint_lights", "footprint_per_axis"]
+           "core_clusters", "pad_clusters", "footprint_lights", "footprint_per_axis"]
 
 DEFAULT_CONTRAST = 8.0
 DEFAULT_MAX_LIGHTS = 8
@@ -193,8 +193,11 @@ def split_lights(env, clusters: LightClusters) -> LightSplit:
     v = values[idx]
     lum = luminance(v)
     t = jnp.asarray(clusters.threshold, dtype)
-    safe_lum = jnp.where(lum > t, lum, 1.0)
-    frac = jnp.where(lum > t, 1.0 - t / safe_lum, 0.0)
+    # Entries labelled k or above are padding (pad_clusters): no excess, and the segment
+    # sums drop them.
+    bright = (lum > t) & (lab < k)
+    safe_lum = jnp.where(bright, lum, 1.0)
+    frac = jnp.where(bright, 1.0 - t / safe_lum, 0.0)
     excess = v * frac[:, None]
     omega = jnp.asarray(omega_np, dtype)[idx]
     w = jnp.asarray(dirs_np, dtype)[idx]
@@ -234,6 +237,19 @@ def select_clusters(clusters: LightClusters, keep) -> LightClusters:
     report = tuple(clusters.report) + (("clusters_returned_to_residual", int((~keep).sum())),)
     return LightClusters(jnp.asarray(np.asarray(clusters.texels)[sel], jnp.int32), jnp.asarray(lab[sel], jnp.int32),
                          clusters.threshold, int(keep.sum()), report)
+
+
+def pad_clusters(clusters: LightClusters, length: int) -> LightClusters:
+    """``clusters`` with its texel list padded to ``length`` entries (texel 0, label
+    ``num_lights``: :func:`split_lights` gives them no excess). Clusters of one map that
+    differ only in their texels then share one compiled split."""
+    idx, lab = np.asarray(clusters.texels), np.asarray(clusters.labels)
+    extra = int(length) - idx.size
+    if extra < 0:
+        raise ValueError(f"cannot pad {idx.size} cluster texels to {length}")
+    return LightClusters(jnp.asarray(np.concatenate([idx, np.zeros(extra, idx.dtype)]), jnp.int32),
+                         jnp.asarray(np.concatenate([lab, np.full(extra, clusters.num_lights, lab.dtype)]), jnp.int32),
+                         clusters.threshold, clusters.num_lights, clusters.report)
 
 
 def core_clusters(env, clusters: LightClusters, fraction: float) -> LightClusters:

@@ -34,11 +34,13 @@ from .specular import PrefilteredCube, lobe_width, prefilter_ggx_rotated
 from .split import (
     DEFAULT_CONTRAST,
     DEFAULT_MAX_LIGHTS,
+    LightClusters,
     LightSplit,
     core_clusters,
     find_light_clusters,
     footprint_lights,
     footprint_per_axis,
+    pad_clusters,
     select_clusters,
     split_lights,
 )
@@ -248,11 +250,17 @@ def residual_sample_count(roughness: float) -> int:
     return 256 if r < 0.2 else (128 if r < 0.5 else 64)
 
 
-@eqx.filter_jit
-def _split_program(env, clusters):
+def _split_program(env, clusters: LightClusters) -> LightSplit:
     # One compiled program for the split: run eagerly, its ~30 array operations would each
-    # compile on their own (most of a first render's set-up time).
-    return split_lights(env, clusters)
+    # compile on their own (most of a first render's set-up time). The clusters' report
+    # stays out of the program's key, so clusters that differ only in it share the program.
+    s = _split_arrays(env, clusters.texels, clusters.labels, clusters.threshold, clusters.num_lights)
+    return LightSplit(s.lights, s.residual, clusters)
+
+
+@eqx.filter_jit
+def _split_arrays(env, texels, labels, threshold: float, num_lights: int) -> LightSplit:
+    return split_lights(env, LightClusters(texels, labels, threshold, num_lights))
 
 
 def fis_first_level(roughness: float, samples: int, base: int) -> int:
@@ -334,8 +342,11 @@ def prefilter_split(
         # clusters found here only the light's core is shaded so; its faint glow rejoins
         # the residual (clusters given are used as they are).
         if found_here:
+            full = int(clusters.texels.shape[0])
             clusters = core_clusters(env, clusters, CORE_FRACTION)
-            split = _split_program(env, clusters)
+            # Padded to the whole clusters' length: the split compiled above serves again.
+            core = _split_program(env, pad_clusters(clusters, full))
+            split = LightSplit(core.lights, core.residual, clusters)  # the unpadded texel list
         shading = footprint_lights(env, clusters, footprint_per_axis(env.image.shape[0], lobe_width(roughness)))
         points = (1,) * shading.num_lights
     base = _cube_base_size(env) if base_size is None else int(base_size)
