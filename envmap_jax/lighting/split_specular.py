@@ -197,7 +197,7 @@ def residual_face_size(base: int, roughness: float, texels_per_lobe: float = 3.0
 
 
 class SplitSpecular(eqx.Module):
-    """What glossy shading of one roughness needs: the :class:`LightSplit`, the residual as
+    """What glossy shading of one roughness needs: the :class:`LightSplit`, the residual as a
     padded mip chain (``residual``, a :class:`~envmap_jax.maps.cubemap.PaddedMip` for
     filtered importance sampling at shading time, from the finest level it reads:
     :func:`fis_first_level`) and,

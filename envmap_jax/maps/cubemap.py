@@ -248,7 +248,7 @@ def _pad_tables(size: int):
 
 
 @functools.lru_cache(maxsize=1)
-def _edge_strips() -> tuple[tuple[int, str, int, bool], ...]:
+def _edge_strips() -> tuple[tuple[int, bool, bool, bool], ...]:
     """For each face (6) and pad edge (top, bottom, left, right): the source face, whether
     the strip is a row (else a column) of it, which one (first or last) and whether it
     runs reversed. Read off :func:`_pad_tables` at a small size: the neighbour relation of
