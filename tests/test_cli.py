@@ -544,6 +544,22 @@ def test_sigterm_removes_partial_files(sky, tmp_path):
     assert leftovers(tmp_path, [sky]) == []
 
 
+def test_discard_removes_the_writers_own_temporary(tmp_path):
+    """A signal during a write can find io.write_image's own temporary (``.<our temporary>.<token>.partial.exr``)
+    next to ours: discarding the group removes both (the SIGTERM test above hit that race)."""
+    from envmap_jax.cli._common import OutputGroup
+
+    out = tmp_path / "big.exr"
+    group = OutputGroup([], [out])
+    ours = group.temp(out)
+    nested = os.path.join(os.path.dirname(ours), "." + os.path.basename(ours) + ".f62441b2.partial.exr")
+    other = tmp_path / "keep.exr"
+    for f in (ours, nested, other):
+        open(f, "w").close()
+    group.discard()
+    assert leftovers(tmp_path, [other]) == []
+
+
 def test_keyword_suggestions_are_given_as_the_commands_options():
     """A library message that suggests a keyword (``use model='cube'``) is printed with the
     option of the command that raised it, and a typed Suggestion the command has no option

@@ -14,6 +14,7 @@ Limits (documented in the README, overridable):
 from __future__ import annotations
 
 import argparse
+import glob
 import math
 import os
 import secrets
@@ -279,7 +280,11 @@ class OutputGroup:
         """Remove every temporary written so far (a ``{face}`` name both as the six face
         files and as itself: a writer that is not writing faces takes it literally)."""
         leftovers = [t for t, _ in self._pairs()] + [t for t in self._temps.values() if "{face}" in t]
-        for tmp in leftovers:
+        # A writer interrupted mid-file (a signal) leaves its own temporary next to ours:
+        # io.write_image writes ``.<our name>.<token>.partial<ext>`` and renames it onto ours.
+        nested = [n for t in leftovers for n in glob.glob(os.path.join(
+            os.path.dirname(t), "." + glob.escape(os.path.basename(t)) + ".*.partial" + os.path.splitext(t)[1]))]
+        for tmp in leftovers + nested:
             try:
                 os.unlink(tmp)
             except FileNotFoundError:
