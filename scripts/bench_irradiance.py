@@ -17,8 +17,12 @@ Targets: order-2 projection of a 6 x 128^2 map plus evaluation at 6 x 32^2 norma
 ``--protocol``: the set-up of issue 13's diffuse target instead: every map area-averaged
 to 128 x 256 (and the procedural sky with suns of 1e5 and 3e5), 3000 Fibonacci normals,
 ``auto``'s structure chosen outside jit and its fit + evaluation jitted with the map as
-the argument, beside order-2 SH jitted the same way. Target: <= 0.5 % mean, <= 2 % max
-error at <= 3x the time of order-2 SH. Writes bench_irradiance_protocol.json.
+the argument, beside order-2 SH jitted the same way (``sh_project``, which projects a
+lat-long map separably: a row DFT, then sums over the rows), and beside order-2 SH as the
+dense texel sum of earlier rounds (a (T, 9) constant times the map). Target: <= 0.5 %
+mean, <= 2 % max error at <= 3x the time of order-2 SH (the separable one). Also records
+the time ``irradiance_auto`` takes to choose (numpy, outside jit). Writes
+bench_irradiance_protocol.json.
 
 Usage: ``python scripts/bench_irradiance.py [--maps N] [--quick] [--protocol] [--out results/]``.
 Writes bench_irradiance.json and bench_irradiance.png and prints a markdown table.
@@ -43,6 +47,7 @@ sys.path.insert(0, str(ROOT))
 import envmap_jax.lighting as lt  # noqa: E402
 from envmap_jax.maps import CubeMap, LatLong, procedural_sky  # noqa: E402
 from envmap_jax.maps import cubemap as cm  # noqa: E402
+from envmap_jax.lighting.sh import sh_eval64  # noqa: E402
 from envmap_jax.maps import latlong as ll  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "envmaps" / "polyhaven_1k"
@@ -136,9 +141,9 @@ def bench_map(name, env, img, normals_np, quick):
     k, order, grid = d["num_texel_lights"], d["order"], d["grid_face_size"]
     # The structure chosen outside jit (texel lights, grid, or the split's clusters) is reused under jit.
     fn = jax.jit(lambda im: lt.fit_irradiance_model(type(env)(im), k, max(order, 0), None, grid,
-                                                     clusters=model.clusters)(normals))
+                                                     clusters=model.clusters, light_texels=model.light_texels)(normals))
     label = (f"split {model.num_lights} disc lights L={order}" if model.clusters is not None
-             else f"{d['family']} K={k} " + (f"grid={grid}" if grid else f"L={order}"))
+             else f"{d['family']} K={k} b={d['light_block']} " + (f"grid={grid}" if grid else f"L={order}"))
     add(
         "auto",
         label,
@@ -190,30 +195,41 @@ def bench_protocol(out: Path, repeats: int = 15) -> list:
         sky = pr.default_sky(sun_radiance=sun, sun_elevation_deg=20.0, sun_azimuth_deg=40.0)
         maps[f"procedural_sun_{sun:.0e}"] = np.asarray(pr.procedural_sky(128, "latlong", sky=sky).image, np.float64)
     rows = []
-    print("| map | auto chose | lights | order-2 SH (ms) | auto (ms) | ratio | auto mean / max err (%) | SH2 mean / max err (%) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| map | auto chose | lights | order-2 SH (ms) | order-2 SH, dense texel sum (ms) | auto (ms) | ratio | "
+          "auto mean / max err (%) | SH2 mean / max err (%) | choice (s) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name, img in maps.items():
         ref = reference_latlong(img, normals_np, factor=1, keep=0)
         image = jnp.asarray(img, jnp.float32)
         sh2 = jax.jit(lambda im: lt.sh_irradiance(lt.sh_project(LatLong(im), 2), nj))
         e2, t2, _ = timed(sh2, image, repeats=repeats)
+        # Last round's order-2 SH: the same sum over texels as a (T, 9) constant times the map.
+        dirs, omega = lt.texel_geometry("latlong", image.shape[:2])
+        w_dense = jnp.asarray(sh_eval64(2, dirs) * omega[:, None], jnp.float32)
+        sh2_dense = jax.jit(lambda im: lt.sh_irradiance(lt.blocked_weighted_sum(w_dense, im.reshape(-1, 3)), nj))
+        _, t2d, _ = timed(sh2_dense, image, repeats=repeats)
         t0 = time.perf_counter()
         model = lt.irradiance_auto(LatLong(image), num_normals=normals_np.shape[0])
         choice_s = time.perf_counter() - t0
         d = model.describe()
         fn = jax.jit(lambda im: lt.fit_irradiance_model(LatLong(im), d["num_texel_lights"], max(d["order"], 0), None,
-                                                         d["grid_face_size"], clusters=model.clusters)(nj))
+                                                         d["grid_face_size"], clusters=model.clusters,
+                                                         light_texels=model.light_texels)(nj))
         ea, ta, _ = timed(fn, image, repeats=repeats)
         (m2, x2), (ma, xa) = errors(e2, ref), errors(ea, ref)
-        chose = (f"{d['family']} K={d['num_texel_lights']} " + (f"grid {d['grid_face_size']}" if d["grid_face_size"]
-                                                                 else f"L={d['order']}"))
-        row = {"map": name, "family": d["family"], "num_texel_lights": d["num_texel_lights"], "order": d["order"],
+        chose = (f"{d['family']} K={d['num_texel_lights']} b={d['light_block']} "
+                 + (f"grid {d['grid_face_size']}" if d["grid_face_size"] else f"L={d['order']}"))
+        row = {"map": name, "family": d["family"], "num_texel_lights": d["num_texel_lights"],
+               "light_block": d["light_block"], "order": d["order"],
                "grid_face_size": d["grid_face_size"], "num_lights": int(model.num_lights), "sh2_s": t2, "auto_s": ta,
-               "time_ratio_vs_sh2": ta / t2, "err_mean": ma, "err_max": xa, "sh2_err_mean": m2, "sh2_err_max": x2,
-               "cost_model_ratio": d["cost_ratio_vs_sh2"], "status": d["status"], "choice_s": choice_s}
+               "sh2_dense_s": t2d, "time_ratio_vs_sh2": ta / t2, "time_ratio_vs_sh2_dense": ta / t2d,
+               "err_mean": ma, "err_max": xa, "sh2_err_mean": m2, "sh2_err_max": x2,
+               "cost_model_ratio": d["cost_ratio_vs_sh2"], "est_max": d["est_max"], "status": d["status"],
+               "choice_s": choice_s}
         rows.append(row)
-        print(f"| {name} | {chose} | {model.num_lights} | {t2 * 1e3:.3f} | {ta * 1e3:.3f} | {ta / t2:.2f} | "
-              f"{ma * 100:.3f} / {xa * 100:.2f} | {m2 * 100:.2f} / {x2 * 100:.1f} |", flush=True)
+        print(f"| {name} | {chose} | {model.num_lights} | {t2 * 1e3:.3f} | {t2d * 1e3:.3f} | {ta * 1e3:.3f} | "
+              f"{ta / t2:.2f} | {ma * 100:.3f} / {xa * 100:.2f} | {m2 * 100:.2f} / {x2 * 100:.1f} | {choice_s:.2f} |",
+              flush=True)
     met = [r for r in rows if r["err_mean"] <= 0.005 and r["err_max"] <= 0.02 and r["time_ratio_vs_sh2"] <= 3.0]
     print(f"\naccuracy met on {sum(r['err_mean'] <= 0.005 and r['err_max'] <= 0.02 for r in rows)} of {len(rows)}; "
           f"accuracy and <= 3x order-2 SH on {len(met)} of {len(rows)}; time ratio "

@@ -425,3 +425,88 @@ def test_split_family_disc_lights_plus_residual_sh():
     model = lt.irradiance_auto(sky, num_normals=300, contrasts=(4.0,))
     fams = {c["family"] for c in model.describe()["candidates"]}
     assert "split" in fams
+
+
+# --------------------------------------------------------------------------------------
+# Block lights and the sh family's structure
+
+
+@pytest.mark.parametrize("kind,shape,block", [("latlong", (16, 32), 4), ("latlong", (8, 16), 1), ("cube", (8,), 2)])
+def test_texel_blocks_tile_the_map_once(kind, shape, block):
+    tb = lt.texel_blocks(kind, shape, block)
+    n = shape[0] * shape[1] if kind == "latlong" else 6 * shape[0] ** 2
+    assert tb.shape == (n // block**2, block**2)
+    assert np.array_equal(np.sort(tb.reshape(-1)), np.arange(n))
+    # each block is one square of rows and columns (of one face)
+    rows = (tb // (shape[1] if kind == "latlong" else shape[0])) % (shape[0])
+    assert (np.ptp(rows, axis=1) == block - 1).all()
+    with pytest.raises(ValueError, match="do not tile"):
+        lt.texel_blocks(kind, shape, 3)
+
+
+def test_block_light_is_exact_where_the_block_is_lit_and_errs_only_at_its_horizon():
+    h, w = 32, 64
+    rng = np.random.default_rng(0)
+    # one colour times a random grey: no colour spread, so where the block is lit its light is exact
+    img = ((rng.random((h, w, 1)) + 0.1) * np.array([1.0, 0.8, 0.6])).astype(np.float32)
+    env = LatLong(jnp.asarray(img))
+    tb = lt.texel_blocks("latlong", (h, w), 4)
+    block = tb[[70]]  # 4 x 4 texels just below the horizon, ~22 degrees across
+    lights = lt.block_lights(env, block)
+    dirs, omega = ll.texel_grid64(h, w).reshape(-1, 3), ll.solid_angles64(h, w).reshape(-1)
+    p = img.reshape(-1, 3).astype(np.float64)[block[0]] * omega[block[0], None]
+    normals = fibonacci_sphere(4000)
+    exact = np.maximum(normals @ dirs[block[0]].T, 0.0) @ p
+    got = np.asarray(lt.shade_lights(lights, jnp.asarray(normals, jnp.float32), directional=True), np.float64)
+    cos_t = normals @ dirs[block[0]].T
+    lit, dark = (cos_t > 0).all(axis=1), (cos_t < 0).all(axis=1)
+    assert np.abs(got - exact)[lit].max() <= 1e-5 * exact.max()  # the first moment, exactly
+    assert np.abs(got[dark]).max() == 0.0 and np.abs(exact[dark]).max() == 0.0
+    assert np.abs(got - exact)[~lit & ~dark].max() > 10 * np.abs(got - exact)[lit].max()  # the horizon band
+    # one texel per light: the texels' exact irradiance
+    one = lt.block_lights(env, tb[:3].reshape(-1, 1)[:5])
+    p1 = img.reshape(-1, 3).astype(np.float64)[tb[:3].reshape(-1)[:5]] * omega[tb[:3].reshape(-1)[:5], None]
+    e1 = np.maximum(normals @ dirs[tb[:3].reshape(-1)[:5]].T, 0.0) @ p1
+    g1 = np.asarray(lt.shade_lights(one, jnp.asarray(normals, jnp.float32), directional=True), np.float64)
+    assert np.abs(g1 - e1).max() <= 1e-6 * e1.max()
+
+
+def _protocol_maps():
+    import sun_scenes as ss
+
+    import envmap_jax.maps.procedural as pr
+
+    maps = {p.stem: ss.area_average(_read_hdr(p).astype(np.float64), 128) for p in POLYHAVEN}
+    for sun in (1e5, 3e5):
+        sky = pr.default_sky(sun_radiance=sun, sun_elevation_deg=20.0, sun_azimuth_deg=40.0)
+        maps[f"procedural_sun_{sun:.0e}"] = np.asarray(pr.procedural_sky(128, "latlong", sky=sky).image, np.float64)
+    return maps
+
+
+@pytest.mark.slow
+def test_auto_meets_the_diffuse_target_on_every_map_and_its_structure_refits_under_jit():
+    """Issue 13's set-up (scripts/bench_irradiance.py --protocol): 128 x 256 maps, 3000
+    Fibonacci normals, a float64 brute-force reference over every texel. The chosen
+    structure is reused under jit on the map as an argument and gives the same model;
+    its cost model is within 3x order-2 SH (measured times: the benchmark)."""
+    if len(POLYHAVEN) < 10:
+        pytest.skip(f"the ten Poly Haven maps are not under {DATA / 'polyhaven_1k'}")
+    normals = fibonacci_sphere(3000)
+    n32 = jnp.asarray(normals, jnp.float32)
+    worst, chosen = {}, {}
+    for name, img in _protocol_maps().items():
+        ref = _exact_latlong_np(img, normals)
+        image = jnp.asarray(img, jnp.float32)
+        model = lt.irradiance_auto(LatLong(image), num_normals=3000)
+        d = model.describe()
+        e = np.asarray(model(n32))
+        rel = _per_normal_rel(e, ref)
+        worst[name] = (rel.mean(), rel.max())
+        chosen[name] = (d["num_texel_lights"], d["light_block"], d["order"])
+        assert d["status"] == "target met within cost budget" and d["cost_ratio_vs_sh2"] <= 3.0, (name, d["status"])
+        refit = jax.jit(lambda im: lt.fit_irradiance_model(LatLong(im), 0, d["order"], light_texels=model.light_texels)(n32))
+        assert np.allclose(np.asarray(refit(image)), e, rtol=1e-4, atol=1e-5 * e.max()), name
+    bad = {k: v for k, v in worst.items() if not (v[0] <= 0.005 and v[1] <= 0.02)}
+    assert not bad, bad  # measured: mean 0.007-0.104 %, max 0.59-1.11 %
+    # the structure follows the map: several orders and light counts, not one fixed choice
+    assert len({c[2] for c in chosen.values()}) >= 3 and len({c[0] for c in chosen.values()}) >= 3, chosen

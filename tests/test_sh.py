@@ -186,3 +186,46 @@ def _closed_form_exact(d):
         [k0 * np.ones_like(x), k1 * y, k1 * z, k1 * x, k2 * x * y, k2 * y * z, k20 * (3 * z * z - 1), k2 * x * z, k22 * (x * x - y * y)],
         axis=-1,
     )
+
+
+# --------------------------------------------------------------------------------------
+# Separable projection of lat-long maps
+
+
+@pytest.mark.parametrize("shape,order", [((8, 16), 2), ((16, 32), 8), ((33, 70), 5), ((64, 128), 16), ((32, 64), 32)])
+def test_separable_latlong_projection_equals_the_float64_texel_sum(shape, order):
+    """Row DFT + row sums + a rotation per band == sum_t L_t Y(w_t) Omega_t, to float32
+    rounding, up to the highest order the rows resolve (W / 2), odd sizes included; a 3e5
+    sun in a few texels."""
+    from envmap_jax.lighting.sh import project_latlong, project_latlong64, sh_eval64
+
+    h, w = shape
+    rng = np.random.default_rng(order)
+    img = rng.random((h, w, 3)) * np.where(rng.random((h, w, 1)) < 0.01, 3.0e5, 1.0)
+    img32 = img.astype(np.float32)
+    dirs, omega = ll.texel_grid64(h, w).reshape(-1, 3), ll.solid_angles64(h, w).reshape(-1)
+    ref = (sh_eval64(order, dirs) * omega[:, None]).T @ img32.reshape(-1, 3).astype(np.float64)
+    got = np.asarray(project_latlong(jnp.asarray(img32), order), np.float64)
+    assert np.abs(got - ref).max() <= 1e-6 * np.abs(ref).max()  # measured 3.7e-8 - 1.1e-7
+    assert np.abs(project_latlong64(img32, order) - ref).max() <= 1e-12 * np.abs(ref).max()
+    # sh_project takes this path for lat-long maps
+    assert np.array_equal(np.asarray(sh_project(LatLong(jnp.asarray(img32)), order)), np.asarray(got, np.float32))
+
+
+def test_separable_projection_selected_bands_gradient_and_limits():
+    from envmap_jax.lighting.sh import latlong_projection, project_latlong, sh_eval64
+
+    h, w = 16, 32
+    img = jnp.asarray(np.random.default_rng(3).random((h, w, 3)), jnp.float32)
+    full = np.asarray(project_latlong(img, 6))
+    part = np.asarray(project_latlong(img, 6, (0, 2, 6)))
+    keep = latlong_projection(h, w, 6, (0, 2, 6)).coeffs
+    assert np.array_equal(keep, np.r_[0, np.arange(4, 9), np.arange(36, 49)])
+    assert np.allclose(part, full[keep], rtol=0, atol=1e-6 * np.abs(full).max())
+    # linear: the gradient of one coefficient is its weight Y_k(w_t) Omega_t
+    g = np.asarray(jax.grad(lambda im: project_latlong(im, 4)[7, 1])(img))
+    dirs, omega = ll.texel_grid64(h, w), ll.solid_angles64(h, w)
+    want = sh_eval64(4, dirs)[..., 7] * omega
+    assert np.abs(g[..., 1] - want).max() <= 1e-6 * np.abs(want).max() and not g[..., 0].any()
+    with pytest.raises(ValueError, match="at least 34 texels wide"):
+        project_latlong(img, 17)

@@ -14,6 +14,7 @@
 from .irradiance import (
     RH_CONSTANTS,
     IrradianceModel,
+    block_lights,
     clamped_cosine_kernel,
     clamped_cosine_sh,
     eval_irradiance_model,
@@ -27,6 +28,7 @@ from .irradiance import (
     irradiance_quadratic_form,
     irradiance_sh_coeffs,
     sh_irradiance,
+    texel_blocks,
 )
 from .lights import (
     Lights,
@@ -39,8 +41,12 @@ from .lights import (
     shade_lights,
 )
 from .sh import (
+    LatLongProjection,
     apply_sh_window,
+    latlong_projection,
     num_coeffs,
+    project_latlong,
+    project_latlong64,
     sh_band_window,
     sh_eval,
     sh_index,
@@ -78,6 +84,10 @@ __all__ = [
     "sh_eval",
     "sh_project",
     "sh_project_samples",
+    "project_latlong",
+    "project_latlong64",
+    "latlong_projection",
+    "LatLongProjection",
     "sh_reconstruct",
     "sh_rotate",
     "sh_rotation_matrix",
@@ -100,6 +110,8 @@ __all__ = [
     "irradiance",
     "irradiance_map",
     "grid_lights",
+    "block_lights",
+    "texel_blocks",
     # lights
     "Lights",
     "shade_lights",

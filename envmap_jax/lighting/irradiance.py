@@ -28,6 +28,7 @@ All three are linear in the map, hence differentiable with respect to it.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -35,7 +36,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, Int
 
 from ..maps import cubemap as _cube
 from ..maps.cubemap import CubeMap
@@ -71,6 +72,8 @@ __all__ = [
     "irradiance",
     "irradiance_map",
     "grid_lights",
+    "block_lights",
+    "texel_blocks",
     "eval_irradiance_model",
 ]
 
@@ -209,7 +212,8 @@ class IrradianceModel(eqx.Module):
     """A fitted irradiance model: exact directional lights plus a smooth remainder.
 
     ``E(n) = sum_j i_j max(0, d_j . n) + sum_lm E_lm Y_lm(n)``. The lights are the
-    brightest texels (exact) and, for the ``grid`` family, one light per cell of a coarse
+    brightest texels (exact) or blocks of texels (:func:`block_lights`, whose texel indices
+    ``light_texels`` (K, B) are part of the structure) and, for the ``grid`` family, one light per cell of a coarse
     cube grid carrying the rest of the map (first-moment exact, see
     :func:`grid_lights`); ``sh`` holds irradiance coefficients ``E_lm`` (already
     multiplied by ``A_l`` and the window; bands with ``A_l = 0`` are zero); ``order = -1``
@@ -223,6 +227,7 @@ class IrradianceModel(eqx.Module):
     grid: int = eqx.field(static=True, default=0)
     report: tuple = eqx.field(static=True, default=())
     clusters: LightClusters | None = None
+    light_texels: Int[Array, "K B"] | None = None
 
     def __call__(self, normals: Float[Array, "... 3"]) -> Float[Array, "... C"]:
         return eval_irradiance_model(self, normals)
@@ -237,6 +242,7 @@ class IrradianceModel(eqx.Module):
             "method": "auto",
             "family": "split" if self.clusters is not None else ("grid" if self.grid else "sh"),
             "num_texel_lights": self.num_texel_lights,
+            "light_block": 1 if self.light_texels is None else int(round(math.sqrt(self.light_texels.shape[1]))),
             "grid_face_size": self.grid,
             "num_lights_total": self.num_lights,
             "order": self.order,
@@ -321,22 +327,96 @@ def grid_lights(env, cells: int, exclude=None) -> Lights:
     return Lights(d, inten)
 
 
+@functools.lru_cache(maxsize=32)
+def texel_blocks(kind: str, shape: tuple, block: int) -> np.ndarray:
+    """(num_blocks, block^2) flat texel indices of the map's ``block`` x ``block`` blocks.
+
+    Lat-long blocks tile the (H, W) grid; cube blocks tile each face. Raises ValueError
+    when ``block`` does not divide the grid.
+    """
+    b = int(block)
+    if kind == "cube":
+        (size,) = shape
+        if size % b:
+            raise ValueError(f"blocks of {b} texels do not tile a face of {size}")
+        f, i, j = np.meshgrid(np.arange(6), np.arange(size), np.arange(size), indexing="ij")
+        flat, key = (f * size + i) * size + j, (f * (size // b) + i // b) * (size // b) + j // b
+    else:
+        h, w = shape
+        if h % b or w % b:
+            raise ValueError(f"blocks of {b} texels do not tile a {h} x {w} map")
+        i, j = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+        flat, key = i * w + j, (i // b) * (w // b) + j // b
+    order = np.argsort(key.reshape(-1), kind="stable")
+    return flat.reshape(-1)[order].reshape(-1, b * b).astype(np.int32)
+
+
+def block_lights(env, texels: Int[Array, "K B"]) -> Lights:
+    """One directional light per group of texels, exact wherever the whole group is lit.
+
+    Group ``k`` has moment ``V_k = sum_t L_t Omega_t w_t`` (3 x C); its light points along
+    ``d_k = normalize(lum(V_k))`` with intensity ``i_k = d_k . V_k``, so ``i_k max(0, n .
+    d_k) = sum_t L_t Omega_t (n . w_t)`` for every normal above all its texels' horizon (up
+    to the group's colour spread): the error sits in a band of the group's width around
+    its horizon. A group of one texel is that texel's exact light. Differentiable in the map.
+    """
+    dirs_np, omega_np, values = env_texels(env)
+    idx = jnp.asarray(texels)
+    power = values[idx] * jnp.asarray(omega_np, values.dtype)[idx][..., None]  # (K, B, C)
+    moments = jnp.einsum("kbd,kbc->kdc", jnp.asarray(dirs_np, values.dtype)[idx], power,
+                         precision=jax.lax.Precision.HIGHEST)
+    d, inten = _grid_from_moments(moments, jnp)
+    return Lights(d, inten)
+
+
+def _irradiance_sh_of(kind: str, shape: tuple, values: Float[Array, "T C"], order: int, window) -> Float[Array, "K C"]:
+    """Irradiance SH ``A_l w_l L_lm`` (all ``(order+1)^2``, zero where ``A_l = 0``) of texel values.
+
+    Lat-long maps up to ``order <= W / 2`` are projected separably (``sh.project_latlong``),
+    others by the blocked texel sum over a (T, bands) constant.
+    """
+    sel = _irradiance_bands(order)
+    if kind == "latlong" and order <= shape[1] // 2:
+        bands = tuple(int(b) for b in np.unique(_sh.band_of_index(order)[sel]))
+        coeff_sel = _sh.project_latlong(values.reshape(shape + (values.shape[-1],)), order, bands)
+    else:
+        w = jnp.asarray(_projection_weights_sel(kind, shape, order), values.dtype)
+        coeff_sel = _quad.blocked_weighted_sum(w, values)
+    scale = _a_per_coeff(order)[sel]
+    if window:
+        scale = scale * sh_window(order, window)[sel]
+    full = jnp.zeros((_sh.num_coeffs(order), values.shape[-1]), values.dtype)
+    return full.at[jnp.asarray(sel)].set(coeff_sel * jnp.asarray(scale, values.dtype)[:, None])
+
+
 def fit_irradiance_model(
-    env, num_lights: int, order: int, window: str | None = None, grid: int = 0, report=(), clusters=None
+    env, num_lights: int, order: int, window: str | None = None, grid: int = 0, report=(), clusters=None,
+    light_texels: Int[Array, "K B"] | None = None,
 ) -> IrradianceModel:
     """The auto model with a given structure (jit/grad-able; static structure).
 
     ``clusters`` (a :class:`~envmap_jax.lighting.split.LightClusters`, e.g. from a model
     chosen by :func:`irradiance_auto`): the map's clustered disc lights (exact cap
     irradiance) plus SH of ``order`` of the residual (:mod:`.split`); ``num_lights`` and
-    ``grid`` are then ignored. Otherwise the ``num_lights`` brightest texels become exact
-    lights; the rest of the map goes to SH of ``order`` (``grid = 0``) or to
-    :func:`grid_lights` on a cube grid of face ``grid`` (then ``order`` is -1).
+    ``grid`` are then ignored. ``light_texels`` (K, B) texel indices (e.g. a chosen model's
+    ``light_texels``): each row becomes one :func:`block_lights` light, the rest of the map
+    goes to SH of ``order``; ``num_lights`` and ``grid`` are then ignored. Otherwise the
+    ``num_lights`` brightest texels (by radiance, ``lax.top_k``) become exact lights; the
+    rest of the map goes to SH of ``order`` (``grid = 0``) or to :func:`grid_lights` on a
+    cube grid of face ``grid`` (then ``order`` is -1).
     """
     if clusters is not None:
         return _fit_split_model(env, clusters, int(order), window, report)
-    order = -1 if grid else int(order)
     dirs_np, omega_np, values = env_texels(env)
+    kind, shape, _ = _quad.map_layout(env)
+    if light_texels is not None:
+        idx = jnp.asarray(light_texels, jnp.int32)
+        idx = idx[:, None] if idx.ndim == 1 else idx
+        lights = block_lights(env, idx)
+        residual = values.at[idx.reshape(-1)].set(0.0)
+        coeffs = _irradiance_sh_of(kind, shape, residual, int(order), window)
+        return IrradianceModel(lights, coeffs, int(order), int(idx.shape[0]), 0, tuple(report), light_texels=idx)
+    order = -1 if grid else int(order)
     chans = values.shape[-1]
     if num_lights > 0:
         lights, idx = brightest_texel_lights(env, int(num_lights))
@@ -350,15 +430,7 @@ def fit_irradiance_model(
             jnp.concatenate([lights.directions, g.directions]), jnp.concatenate([lights.intensities, g.intensities])
         )
         return IrradianceModel(all_lights, jnp.zeros((0, chans), values.dtype), -1, int(num_lights), int(grid), tuple(report))
-    kind, shape, _ = _quad.map_layout(env)
-    sel = _irradiance_bands(order)
-    w = jnp.asarray(_projection_weights_sel(kind, shape, order), values.dtype)
-    coeff_sel = _quad.blocked_weighted_sum(w, residual)
-    scale = _a_per_coeff(order)[sel]
-    if window:
-        scale = scale * sh_window(order, window)[sel]
-    full = jnp.zeros((_sh.num_coeffs(order), chans), values.dtype)
-    full = full.at[jnp.asarray(sel)].set(coeff_sel * jnp.asarray(scale, values.dtype)[:, None])
+    full = _irradiance_sh_of(kind, shape, residual, order, window)
     return IrradianceModel(lights, full, order, int(num_lights), 0, tuple(report))
 
 
@@ -394,8 +466,15 @@ def _projection_weights_sel(kind: str, shape: tuple, order: int) -> np.ndarray:
     return (y * omega[:, None]).astype(np.float32)
 
 
-AUTO_ORDERS = (2, 4, 6, 8)
+AUTO_ORDERS = (2, 4, 8, 12, 16, 24, 32)
+AUTO_CUBE_MAX_ORDER = 8
+"""Cube maps are projected by a (T, bands) constant, which grows like ``T L^2``; their
+``sh`` candidates stop at this order. Lat-long maps are projected separably (any order
+up to ``W / 2``)."""
 AUTO_LIGHTS = (0, 4, 16, 64, 256, 1024)
+AUTO_BLOCKS = (1, 2, 4)
+"""Block sizes of the ``sh`` family's lights: the K brightest (by power) b x b blocks of
+texels, one :func:`block_lights` light each."""
 AUTO_GRIDS = (4, 8, 16, 32)
 AUTO_GRID_LIGHTS = (0, 16, 64, 256, 1024, 4096)
 AUTO_CONTRASTS = ()
@@ -406,15 +485,43 @@ search costs ~20 s per 1k map; pass e.g. ``contrasts=(2, 4, 8, 16, 32, 64, 128)`
 _AUTO_REF_NORMALS = 6 * 32 * 32
 
 
-def _auto_cost(t: int, num_lights: int, order: int, grid: int, n_eval: int) -> float:
-    """Multiply-adds per channel of fitting (one pass over the map) plus ``n_eval`` evaluations."""
-    if grid < 0:  # split family: disc lights cost ~20 multiply-adds each (the cap formula)
-        nsel = len(_irradiance_bands(order))
-        return float(t * nsel + n_eval * (nsel + 20 * num_lights))
-    if grid:
+def _auto_cost(t: int, num_lights: int, order: int, grid: int, n_eval: int, rows: int = 0, block: int = 1) -> float:
+    """Cost of fitting (one pass over the map) plus ``n_eval`` evaluations, in multiply-adds.
+
+    ``rows`` > 0: a lat-long map of that many rows projected separably. Its cost is
+    calibrated on measured times (128 x 256 maps, 3000 normals, orders 2-32, 0-256 lights
+    of 1 or 16 texels, a 2-core x86 CPU; within 0.35 of the measured ratio to order-2 SH):
+    the pass over the map costs as much as ~130 multiply-adds per texel (the row DFT is
+    memory-bound), zeroing the light texels in a copy ~50 per texel, and each normal pays
+    its ``(L+1)^2`` basis functions and ~2.4 per light. Otherwise the projection costs
+    ``t x bands``; evaluating the bands used plus about 2 per directional light and 20
+    per disc light.
+    """
+    nsel = len(_irradiance_bands(order)) if order >= 0 else 0
+    if grid > 0:
         return float(3 * t + n_eval * 2 * (num_lights + 6 * grid * grid))
-    nsel = len(_irradiance_bands(order))
+    if rows:
+        fit = 130.0 * t + (50.0 * t + num_lights * block * block if num_lights else 0.0)
+        per_light = 20.0 if grid < 0 else 2.4
+        return float(fit + n_eval * ((order + 1) ** 2 + per_light * num_lights))
+    if grid < 0:  # split family
+        return float(t * nsel + n_eval * (nsel + 20 * num_lights))
     return float(t * nsel + n_eval * (nsel + 2 * num_lights))
+
+
+def _horizon_probes(directions: np.ndarray, lights: int = 64, per_light: int = 8) -> np.ndarray:
+    """Normals on the horizons of the first ``lights`` block lights (``per_light`` each).
+
+    A block light's error is a band of the block's width around its horizon, narrower
+    than the spacing of a few hundred Fibonacci probes, so the estimate looks there too.
+    """
+    d = directions[:lights]
+    helper = np.where(np.abs(d[:, 2:3]) < 0.9, np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0.0, 0.0]]))
+    u = np.cross(d, helper)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(d, u)
+    phi = 2.0 * np.pi * (np.arange(per_light) + 0.5) / per_light
+    return (u[:, None] * np.cos(phi)[None, :, None] + v[:, None] * np.sin(phi)[None, :, None]).reshape(-1, 3)
 
 
 def _np_project(order: int, dirs: np.ndarray, power: np.ndarray, chunk: int = 65536) -> np.ndarray:
@@ -434,12 +541,13 @@ def irradiance_auto(
     num_normals: int = _AUTO_REF_NORMALS,
     orders: tuple[int, ...] = AUTO_ORDERS,
     light_counts: tuple[int, ...] = AUTO_LIGHTS,
-    grids: tuple[int, ...] = AUTO_GRIDS,
+    grids: tuple[int, ...] | None = None,
     grid_light_counts: tuple[int, ...] = AUTO_GRID_LIGHTS,
-    num_probes: int = 384,
+    num_probes: int = 2048,
     window: str | None = None,
     contrasts: tuple[float, ...] = AUTO_CONTRASTS,
     max_split_lights: int = 8,
+    blocks: tuple[int, ...] = AUTO_BLOCKS,
 ) -> IrradianceModel:
     """Fit the ``auto`` model, choosing its structure for an error target, and report the choice.
 
@@ -448,12 +556,18 @@ def irradiance_auto(
     clustered disc lights of :mod:`.split` at threshold ``contrast`` x the residual's mean,
     at most ``max_split_lights``, with their exact cap irradiance, + order-L SH of the
     residual; estimated the same way),
-    ``sh`` (the K brightest texels as exact lights + order-L SH of the rest) and ``grid``
-    (the K brightest texels + :func:`grid_lights` of the rest on a cube grid of face s).
-    Each candidate's error is *estimated* at ``num_probes`` Fibonacci normals against a
-    reference (the exact sum when the map has <= 2^17 texels, else grid lights of face
-    64, whose error is far below the targets): the SH family's from the map's exact
-    order-8 projection minus the lights' own, the grid family's from the cell moments.
+    ``sh`` (the K brightest b x b blocks of texels, ranked by power, for b in ``blocks``,
+    as :func:`block_lights` (exact texel lights for b = 1) + order-L SH of the rest; lat-long
+    maps reach order 32 through the separable projection, cube maps stop at
+    ``AUTO_CUBE_MAX_ORDER``) and ``grid`` (the K brightest texels + :func:`grid_lights` of
+    the rest on a cube grid of face s).
+    Each candidate's error is *estimated* at ``num_probes`` Fibonacci normals (and 8 on the
+    horizon of each of the 64 brightest blocks of every b > 1, where block lights err) against a
+    reference (the exact sum when the map has <= 2^17 texels, else the 4096 most powerful
+    texels exact and grid lights of face 64 for the rest, whose error is far below the
+    targets): the SH family's from the map's exact
+    projection at the highest order minus the lights' own, the grid family's from the
+    cell moments.
     The cheapest candidate (cost model: one pass over the map plus ``num_normals``
     evaluations, see ``_auto_cost``) whose estimate is within ``safety`` x the targets and
     whose cost is within ``max_cost_ratio`` x order-2 SH is taken; else the cheapest that
@@ -461,6 +575,8 @@ def irradiance_auto(
     the fitted model is differentiable in the map (:func:`fit_irradiance_model`).
     """
     dirs_np, omega_np, values = env_texels(env)
+    if grids is None:  # a lat-long map's separable sh family is far cheaper at equal error
+        grids = AUTO_GRIDS if _quad.map_layout(env)[0] == "cube" else ()
     if isinstance(values, jax.core.Tracer):
         raise ValueError(
             "irradiance_auto chooses its structure from the map's values, which are not known under "
@@ -470,7 +586,20 @@ def irradiance_auto(
     t = values.shape[0]
     vals64 = np.asarray(values, np.float64)
     power = vals64 * omega_np[:, None]
-    probes = fibonacci_sphere(num_probes)
+    lum = vals64 @ np.asarray(_LUM) if vals64.shape[1] == 3 else vals64.mean(axis=1)
+    # The sh family's lights: the brightest b x b blocks (by power; b = 1: texels).
+    lum_power = lum * omega_np
+    block_texels = {}
+    for b in blocks:
+        try:
+            tb = texel_blocks(kind, shape, b)
+        except ValueError:
+            continue
+        kb = int(min(max(light_counts), tb.shape[0] // 4))
+        block_texels[b] = tb[np.argsort(-lum_power[tb].sum(axis=1), kind="stable")[:kb]]
+    probes = np.concatenate([fibonacci_sphere(num_probes)] + [
+        _horizon_probes(_grid_from_moments(np.einsum("kbd,kbc->kdc", dirs_np[tb], power[tb]), np)[0])
+        for b, tb in block_texels.items() if b > 1])
 
     def grid_moments(cells, pw):
         idx = _cell_index_np(kind, shape, cells)
@@ -483,20 +612,22 @@ def irradiance_auto(
 
     def eval_grid(moments):
         d, inten = _grid_from_moments(moments, np)
-        return np.maximum(probes @ d.T, 0.0) @ inten
+        return sum(np.maximum(probes @ d[s : s + 2048].T, 0.0) @ inten[s : s + 2048] for s in range(0, len(d), 2048))
 
     if t <= (1 << 17):
-        e_ref = np.zeros((num_probes, power.shape[1]))
-        for s in range(0, t, 16384):
-            e_ref += np.maximum(probes @ dirs_np[s : s + 16384].T, 0.0) @ power[s : s + 16384]
+        e_ref = np.zeros((probes.shape[0], power.shape[1]))
+        for s in range(0, t, 2048):  # chunks whose cosines stay in cache
+            e_ref += np.maximum(probes @ dirs_np[s : s + 2048].T, 0.0) @ power[s : s + 2048]
         ref_kind = "exact"
-    else:
-        e_ref = eval_grid(grid_moments(64, power))
-        ref_kind = "grid64"
+    else:  # the 4096 most powerful texels exact, grid lights of face 64 for the dim rest
+        exact = np.argsort(-lum_power, kind="stable")[:4096]
+        rest = power.copy()
+        rest[exact] = 0.0
+        e_ref = eval_grid(grid_moments(64, rest)) + np.maximum(probes @ dirs_np[exact].T, 0.0) @ power[exact]
+        ref_kind = "grid64+4096 texels"
     floor = 0.01 * np.maximum(e_ref.mean(axis=0, keepdims=True), 1e-30)
     denom = np.maximum(e_ref, floor)
 
-    lum = vals64 @ np.asarray(_LUM) if vals64.shape[1] == 3 else vals64.mean(axis=1)
     kmax = int(min(max(tuple(light_counts) + tuple(grid_light_counts)), t // 4))
     top = np.argsort(-lum, kind="stable")[:kmax]
     l_dirs, l_pow = dirs_np[top], power[top]
@@ -506,21 +637,43 @@ def irradiance_auto(
         return l_cos[:, :k] @ l_pow[:k]
 
     rows = []
+    separable = kind == "latlong"
+    orders = tuple(sorted(o for o in orders if (o <= shape[1] // 2 if separable else o <= AUTO_CUBE_MAX_ORDER))) or (2,)
     lmax = max(orders)
-    c_full = _np_project(lmax, dirs_np, power)
-    y_lights = _sh.sh_eval64(lmax, l_dirs)
+    if separable:
+        c_full = _sh.project_latlong64(vals64.reshape(shape + (vals64.shape[1],)), lmax)
+    else:
+        c_full = _np_project(lmax, dirs_np, power)
     y_probes = _sh.sh_eval64(lmax, probes)
-    a_full = _a_per_coeff(lmax) * (sh_window(lmax, window) if window else 1.0)
-    for order in orders:
-        nk = _sh.num_coeffs(order)
-        a = _a_per_coeff(order) * (sh_window(order, window) if window else 1.0)
+    # Only the bands with A_l != 0, column-major so that each order's columns are contiguous.
+    sel_max = _irradiance_bands(lmax)
+    y_sel = np.asfortranarray(y_probes[:, sel_max])
+    for b, top_b in block_texels.items():
+        kb = top_b.shape[0]
+        p_b = power[top_b]  # (kb, B, C)
+        d_b, i_b = _grid_from_moments(np.einsum("kbd,kbc->kdc", dirs_np[top_b], p_b), np)
+        cos_b = np.maximum(probes @ d_b.T, 0.0)
+        # Each block's own projection, accumulated over the blocks in rank order.
+        y_b = np.einsum("kbn,kbc->knc", _sh.sh_eval64(lmax, dirs_np[top_b]), p_b)
+        cum_y = np.concatenate([np.zeros((1,) + y_b.shape[1:]), np.cumsum(y_b, axis=0)])
         for k in light_counts:
-            if k > kmax:
+            if k > kb or (b > 1 and k == 0):
                 continue
-            c_res = c_full[:nk] - y_lights[:k, :nk].T @ l_pow[:k]
-            e = light_part(k) + y_probes[:, :nk] @ (a[:, None] * c_res)
-            rows.append(("sh", k, order, 0, e))
-    del a_full
+            e_lights = cos_b[:, :k] @ i_b[:k]
+            c_res = c_full - cum_y[k]
+            if window:  # the window's shape depends on the order
+                per_order = [y_probes[:, : _sh.num_coeffs(o)] @ ((_a_per_coeff(o) * sh_window(o, window))[:, None]
+                                                                   * c_res[: _sh.num_coeffs(o)]) for o in orders]
+            else:  # without one, order L's sum extends order L' < L's by the bands between
+                weighted = (_a_per_coeff(lmax)[:, None] * c_res)[sel_max]
+                per_order, acc, done = [], 0.0, 0
+                for o in orders:
+                    n_o = len(_irradiance_bands(o))
+                    acc = acc + y_sel[:, done:n_o] @ weighted[done:n_o]
+                    per_order.append(acc)
+                    done = n_o
+            for order, e_sh in zip(orders, per_order):
+                rows.append(("sh", k, order, 0, e_lights + e_sh, None, b))
     for cells in grids:
         m_full = grid_moments(cells, power)
         idx_l = _cell_index_np(kind, shape, cells)[top]
@@ -530,7 +683,7 @@ def irradiance_auto(
             m = m_full.copy()
             np.add.at(m, idx_l[:k], -(l_pow[:k, None, :] * l_dirs[:k, :, None]))
             e = light_part(k) + eval_grid(m)
-            rows.append(("grid", k, -1, cells, e))
+            rows.append(("grid", k, -1, cells, e, None, 1))
 
     # Split family: clustered disc lights (lighting.split) + SH of the residual.
     split_clusters = {}
@@ -551,24 +704,26 @@ def irradiance_auto(
             a = _a_per_coeff(order) * (sh_window(order, window) if window else 1.0)
             c_res = c_full[:nk] - y_texels[:, :nk].T @ (excess * omega_np[idx, None])
             e = e_l + y_probes[:, :nk] @ (a[:, None] * c_res)
-            rows.append(("split", cl.num_lights, order, -1, e, contrast))
-    rows = [r if len(r) == 6 else r + (None,) for r in rows]
+            rows.append(("split", cl.num_lights, order, -1, e, contrast, 1))
 
-    base_cost = _auto_cost(t, 0, 2, 0, num_normals)
+    sep_rows = shape[0] if separable else 0
+    base_cost = _auto_cost(t, 0, 2, 0, num_normals, sep_rows)
     table = []
-    for fam, k, order, cells, e, contrast in rows:
+    for fam, k, order, cells, e, contrast, b in rows:
         rel = np.abs(e - e_ref) / denom
         table.append(
             {
                 "family": fam,
                 "contrast": contrast,
                 "num_texel_lights": int(k) if fam != "split" else 0,
+                "light_block": int(b),
                 "num_split_lights": int(k) if fam == "split" else 0,
                 "order": int(order),
                 "grid_face_size": int(cells),
                 "est_mean": float(rel.mean()),
                 "est_max": float(rel.max()),
-                "cost_ratio": _auto_cost(t, k, order, cells, num_normals) / base_cost,
+                "cost_ratio": _auto_cost(t, k, order, cells, num_normals, sep_rows if fam != "grid" else 0, b)
+                / base_cost,
             }
         )
     ok = [r for r in table if r["est_mean"] <= safety * target_mean and r["est_max"] <= safety * target_max]
@@ -589,16 +744,28 @@ def irradiance_auto(
         ("cost_ratio_vs_sh2", best["cost_ratio"]),
         ("cost_model_normals", int(num_normals)),
         ("estimate_reference", ref_kind),
-        ("light_power_fraction", float(l_pow[: best["num_texel_lights"]].sum() / max(power.sum(), 1e-300))),
+        ("light_power_fraction", float(
+            (power[block_texels[best["light_block"]][: best["num_texel_lights"]]].sum() if best["family"] == "sh"
+             else l_pow[: best["num_texel_lights"]].sum()) / max(power.sum(), 1e-300))),
         ("window", window),
         ("error_definition", "|E - E_ref| / max(E_ref, 0.01 mean E_ref), per normal and channel"),
         ("candidates", tuple(tuple(sorted(r.items())) for r in table)),
     )
     if best["family"] == "split":
         return fit_irradiance_model(env, 0, best["order"], window, 0, report, split_clusters[best["contrast"]])
-    return fit_irradiance_model(
-        env, best["num_texel_lights"], max(best["order"], 0), window, best["grid_face_size"], report
-    )
+    if best["family"] == "sh":
+        chosen = block_texels[best["light_block"]][: best["num_texel_lights"]]
+        model = _fit_compiled(env, 0, best["order"], window, 0, chosen)
+    else:
+        model = _fit_compiled(env, best["num_texel_lights"], max(best["order"], 0), window, best["grid_face_size"], None)
+    return dataclasses.replace(model, report=report)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4))
+def _fit_compiled(env, num_lights, order, window, grid, light_texels):
+    """:func:`fit_irradiance_model` as one program (eagerly its ~80 small operations would
+    each compile on a map's first fit)."""
+    return fit_irradiance_model(env, num_lights, order, window, grid, light_texels=light_texels)
 
 
 # --------------------------------------------------------------------------------------

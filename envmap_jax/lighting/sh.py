@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -47,6 +48,10 @@ __all__ = [
     "sh_order_of",
     "sh_eval",
     "sh_project",
+    "project_latlong",
+    "project_latlong64",
+    "latlong_projection",
+    "LatLongProjection",
     "sh_project_samples",
     "sh_reconstruct",
     "sh_rotation_matrix",
@@ -153,11 +158,153 @@ def sh_project(env, order: int) -> Float[Array, "K C"]:
     ``Omega_t`` are the exact texel solid angles and ``w_t`` the texel centres, i.e. the
     map is read as piecewise constant over texels and the basis is sampled at texel
     centres. Returns ((order+1)^2, C) in the map's dtype; linear (hence differentiable)
-    in the map. Sums are blocked + pairwise (module doc).
+    in the map. A lat-long map with ``order <= W / 2`` is projected separably
+    (:func:`project_latlong`); otherwise the sums are blocked + pairwise (module doc).
     """
     kind, shape, values = _layout(env)
+    if kind == "latlong" and int(order) <= shape[1] // 2:
+        return project_latlong(env.image, int(order))
     w = jnp.asarray(_projection_weights_np(kind, shape, int(order)), values.dtype)
     return blocked_weighted_sum(w, values)
+
+
+# A lat-long map's texel centres lie on circles of latitude about +Y, at longitudes that
+# step uniformly with the column. In a frame whose polar axis is +Y (the "native" frame
+# w' = (z, x, y), a cyclic permutation, hence a rotation) every basis function factors as
+# Q(y) trig(|m| phi'), so its projection is a DFT along each row followed by a sum over the
+# rows: O(H W log W + H L^2) instead of O(H W L^2), and no (H W, K) constant. The native
+# coefficients are turned into the standard ones band by band (rotations do not mix bands).
+
+
+def _native(dirs: np.ndarray) -> np.ndarray:
+    """Directions in the native frame of a lat-long map: its pole +Y becomes the basis' z."""
+    return np.stack([dirs[..., 2], dirs[..., 0], dirs[..., 1]], axis=-1)
+
+
+class LatLongProjection(NamedTuple):
+    """Constants of the separable projection of an (H, W) lat-long map (see
+    :func:`latlong_projection`); numpy, built once per layout, order and band set.
+
+    ``shift`` (M,) complex: ``exp(-i pi m / W)``, turning the row DFT into sums against
+    ``cos``/``sin(m theta_w)`` at column centres ``theta_w = 2 pi (w + 1/2) / W``.
+    ``legendre`` (M, S, 2H): per ``|m|`` and slot, the row weights ``(a_h, b_h)`` with
+    ``Y'_k(w_hw) Omega_h = a_h cos(|m| theta_w) + b_h sin(|m| theta_w)``.
+    ``slot`` (K,): index into the flattened (M, S) result of each native coefficient.
+    ``rotation`` (B, D, D), ``band_index`` (B, D): per band the matrix from native to
+    standard coefficients and the positions of the band's coefficients among the K (-1:
+    padding). ``coeffs`` (K,): flat standard indices returned, in order.
+    """
+
+    shift: np.ndarray
+    legendre: np.ndarray
+    slot: np.ndarray
+    rotation: np.ndarray
+    band_index: np.ndarray
+    coeffs: np.ndarray
+
+
+@functools.lru_cache(maxsize=32)
+def latlong_projection(height: int, width: int, order: int, bands: tuple[int, ...] | None = None) -> LatLongProjection:
+    """The constants of :func:`project_latlong` for an (H, W) map, up to ``order``, for the
+    bands ``bands`` (all by default), checked on columns not used to fit them.
+
+    Raises ValueError for ``order > W / 2`` (the row DFT cannot resolve ``|m| > W / 2``).
+    """
+    order = int(order)
+    if order > width // 2:
+        raise ValueError(f"a separable projection to order {order} needs a map at least {2 * order} texels wide")
+    bands = tuple(range(order + 1)) if bands is None else tuple(sorted(int(b) for b in bands))
+    coeffs = np.array([sh_index(l, m) for l in bands for m in range(-l, l + 1)])
+    grid = texel_geometry("latlong", (height, width))[0].reshape(height, width, 3)
+    omega = texel_geometry("latlong", (height, width))[1].reshape(height, width)[:, 0]
+    # Three columns determine (a_h, b_h) for every |m| <= W / 2 (at |m| = W / 2 the cosine
+    # vanishes on every column centre, and so does its row sum); two others check them.
+    fit_cols = np.unique(np.array([0, 1, 3]) % width)
+    check_cols = np.unique(np.array([2, width // 2 + 1, width - 1]) % width)
+    theta = 2.0 * np.pi * (np.arange(width) + 0.5) / width
+    m_of = np.array([abs(m) for l in bands for m in range(-l, l + 1)])
+    per_m = [np.flatnonzero(m_of == mu) for mu in range(order + 1)]
+    slots = max(len(k) for k in per_m)
+    legendre = np.zeros((order + 1, slots, 2 * height))
+    slot = np.zeros(len(coeffs), np.int64)
+    y_fit = sh_eval64(order, _native(grid[:, fit_cols]))[..., coeffs] * omega[:, None, None]  # (H, F, K)
+    y_check = sh_eval64(order, _native(grid[:, check_cols]))[..., coeffs] * omega[:, None, None]
+    for mu, ks in enumerate(per_m):
+        if not len(ks):
+            continue
+        design = np.stack([np.cos(mu * theta), np.sin(mu * theta)], axis=-1)  # (W, 2)
+        ab = np.einsum("cf,hfn->hnc", np.linalg.pinv(design[fit_cols]), y_fit[..., ks])  # (H, n, 2)
+        err = np.abs(np.einsum("fc,hnc->hfn", design[check_cols], ab) - y_check[..., ks]).max()
+        if err > 1e-9 * max(np.abs(y_check[..., ks]).max(), 1e-300):
+            raise AssertionError(f"lat-long columns are not uniform in longitude (fit error {err:.2e})")
+        legendre[mu, : len(ks), :height] = ab[..., 0].T
+        legendre[mu, : len(ks), height:] = ab[..., 1].T
+        slot[ks] = mu * slots + np.arange(len(ks))
+    # Native from standard: Y(P w) = D Y(w) per band, so c_native = D c_standard.
+    probe = _fibonacci64(max(64, 4 * (2 * order + 1)))
+    width_b = 2 * max(bands) + 1
+    rotation = np.zeros((len(bands), width_b, width_b))
+    band_index = -np.ones((len(bands), width_b), np.int64)
+    start = 0
+    y_std_all, y_nat_all = sh_eval64(order, probe), sh_eval64(order, _native(probe))
+    for i, l in enumerate(bands):
+        idx = np.arange(l * l, (l + 1) * (l + 1))
+        d_t = np.linalg.lstsq(y_std_all[:, idx], y_nat_all[:, idx], rcond=None)[0]
+        rotation[i, : len(idx), : len(idx)] = np.linalg.inv(d_t.T)
+        band_index[i, : len(idx)] = start + np.arange(len(idx))
+        start += len(idx)
+    return LatLongProjection(np.exp(-1j * np.pi * np.arange(order + 1) / width), legendre, slot, rotation,
+                             band_index, coeffs)
+
+
+def _fibonacci64(n: int) -> np.ndarray:
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    phi = k * np.pi * (3.0 - np.sqrt(5.0))
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
+
+
+def project_latlong(
+    image: Float[Array, "H W C"], order: int, bands: tuple[int, ...] | None = None
+) -> Float[Array, "K C"]:
+    """:func:`sh_project` of an (H, W, C) lat-long image, computed separably.
+
+    ``L_k = sum_h sum_w L_hw Y_k(w_hw) Omega_h``: a real DFT along each row gives
+    ``sum_w L_hw (cos, sin)(m theta_w)`` for ``m <= order``; the row weights of
+    :func:`latlong_projection` sum them over the rows into native-frame coefficients,
+    which one rotation per band turns into the standard ones. Returns the coefficients
+    of ``bands`` (all bands by default; flat order of ``latlong_projection(...).coeffs``),
+    (K, C) in the image's dtype. Linear in the image (differentiable, vmappable); equal to
+    the texel sum to float32 rounding (the DFT's error grows like ``log W``).
+    """
+    h, w, _ = image.shape
+    pj = latlong_projection(h, w, int(order), None if bands is None else tuple(bands))
+    return _separable(image, pj, jnp)
+
+
+def project_latlong64(image: np.ndarray, order: int, bands: tuple[int, ...] | None = None) -> np.ndarray:
+    """float64 numpy twin of :func:`project_latlong` (for choices made outside jit)."""
+    image = np.asarray(image, np.float64)
+    h, w, _ = image.shape
+    return _separable(image, latlong_projection(h, w, int(order), None if bands is None else tuple(bands)), np)
+
+
+def _separable(image, pj: LatLongProjection, xp):
+    """The separable projection of :func:`project_latlong` with numpy or jax (``xp``)."""
+    c = image.shape[-1]
+    m = pj.legendre.shape[0]
+    const = (lambda a: jnp.asarray(a, image.dtype)) if xp is jnp else (lambda a: a)
+    exact = {"precision": jax.lax.Precision.HIGHEST} if xp is jnp else {}
+    shift = pj.shift.astype(np.complex64) if image.dtype == np.float32 else pj.shift
+    f = xp.fft.rfft(image, axis=1)[:, :m] * xp.asarray(shift)[None, :, None]
+    g = xp.concatenate([f.real, -f.imag], axis=0).transpose(1, 0, 2).astype(image.dtype)  # (M, 2H, C)
+    per_slot = xp.einsum("msk,mkc->msc", const(pj.legendre), g, **exact)
+    native = per_slot.reshape(-1, c)[pj.slot]
+    padded = xp.where((pj.band_index >= 0)[..., None], native[np.maximum(pj.band_index, 0)], 0.0)
+    std = xp.einsum("bij,bjc->bic", const(pj.rotation), padded, **exact)
+    # band_index counts the coefficients row by row, so its valid entries are in order.
+    return std.reshape(-1, c)[np.flatnonzero(pj.band_index.reshape(-1) >= 0)]
 
 
 def sh_project_samples(
