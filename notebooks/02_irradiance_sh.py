@@ -140,7 +140,8 @@ for name, env in maps.items():
     auto_models[name] = model
     d = model.describe()
     k, order, grid = d["num_texel_lights"], max(d["order"], 0), d["grid_face_size"]
-    fn = jax.jit(lambda faces, n, k=k, order=order, grid=grid: ej.fit_irradiance_model(ej.CubeMap(faces), k, order, None, grid)(n))
+    fn = jax.jit(lambda faces, n, k=k, order=order, grid=grid, tex=model.light_texels: ej.fit_irradiance_model(
+        ej.CubeMap(faces), k, order, None, grid, light_texels=tex)(n))
     e, first, med = timed(fn, env.faces, normals, repeats=3)
     err = rel_error(e, results[name]["exact"]["E"])
     detail = f"{k} lights + " + (f"grid 6×{grid}²" if grid else f"SH L={order}")
@@ -294,12 +295,13 @@ for name, model in auto_models.items():
     ok = lambda c: c["est_mean"] <= d["safety"] * d["target_mean"] and c["est_max"] <= d["safety"] * d["target_max"]  # noqa: E731
     shown = sorted([c for c in cands if ok(c)], key=lambda c: c["cost_ratio"])[:6]
     shown += sorted([c for c in cands if c["family"] == "sh" and c["num_texel_lights"] == 0], key=lambda c: c["order"])
-    chosen = (d["num_texel_lights"], d["order"], d["grid_face_size"])
-    print_table([("→" if (c["num_texel_lights"], c["order"], c["grid_face_size"]) == chosen else "",
-                  c["family"], c["num_texel_lights"], c["order"] if c["family"] == "sh" else "-",
+    chosen = (d["num_texel_lights"], d["light_block"], d["order"], d["grid_face_size"])
+    print_table([("→" if (c["num_texel_lights"], c["light_block"], c["order"], c["grid_face_size"]) == chosen else "",
+                  c["family"], c["num_texel_lights"], f"{c['light_block']}²", c["order"] if c["family"] == "sh" else "-",
                   c["grid_face_size"] or "-", c["cost_ratio"], c["est_mean"], c["est_max"], "✓" if ok(c) else "")
                  for c in shown],
-                ["", "family", "texel lights", "SH order", "grid", "cost × SH2", "est mean", "est max", "meets"])
+                ["", "family", "lights", "texels each", "SH order", "grid", "cost × SH2", "est mean", "est max",
+                 "meets"])
 
 # %% [markdown]
 # In words: on a map whose power sits in a few texels, no SH order alone meets a 2 % max

@@ -209,10 +209,12 @@ def measure_irradiance():
         for window in (None, "hann"):
             cases.append(("sh", f"L={order}" + (f" {window}" if window else ""),
                           jax.jit(lambda f, n, o=order, w=window: ej.sh_irradiance(ej.sh_project(ej.CubeMap(f), o), n, w))))
-    d = ej.irradiance_auto(env).describe()
+    auto = ej.irradiance_auto(env)
+    d = auto.describe()
     k, order, grid = d["num_texel_lights"], max(d["order"], 0), d["grid_face_size"]
     cases.append(("auto", f"K={k} " + (f"grid={grid}" if grid else f"L={order}"),
-                  jax.jit(lambda f, n: ej.fit_irradiance_model(ej.CubeMap(f), k, order, None, grid)(n))))
+                  jax.jit(lambda f, n: ej.fit_irradiance_model(ej.CubeMap(f), k, order, None, grid,
+                                                               light_texels=auto.light_texels)(n))))
     for method, detail, fn in cases:
         e, first, med = timed(fn, env.faces, normals, repeats=3)
         e = np.asarray(e, np.float64)

@@ -16,12 +16,13 @@ Methods (``irradiance(env, normals, method=...)``):
   optional ringing window. At order 2 this is also the quadratic form
   ``E(n) = n~^T M n~`` with ``n~ = (x, y, z, 1)`` (:func:`irradiance_quadratic_form`,
   constants c1..c5 = 0.429043, 0.511664, 0.743125, 0.886227, 0.247708).
-- ``"auto"``: the compact bright texels (sun, lamps, softboxes) are kept as exact
-  directional lights ``sum_j i_j max(0, d_j . n)`` with ``i_j = L_j Omega_j`` (the seed's
-  ``B = c sum max(0, d . n) i``, c = 1), and the rest of the map goes through SH of
-  low order. The light count and order are chosen for a stated error target from a
-  cheap estimate (see :func:`irradiance_auto`) and reported
-  (``IrradianceModel.describe()``).
+- ``"auto"``: the most powerful texels, or b x b blocks of texels (sun, lamps,
+  softboxes), are kept as directional lights ``sum_j i_j max(0, d_j . n)`` (a texel's
+  ``i_j = L_j Omega_j`` is exact; a block's light sits on its first moment, exact wherever
+  the block is lit, :func:`block_lights`), and the rest of the map goes through SH (up to
+  order 32 on lat-long maps, whose projection is separable, ``sh.project_latlong``). The
+  light count, block size and order are chosen for a stated error target from a cheap
+  estimate (see :func:`irradiance_auto`) and reported (``IrradianceModel.describe()``).
 
 All three are linear in the map, hence differentiable with respect to it.
 """
