@@ -108,13 +108,14 @@ def test_hand_cropped_real_brackets_register_onto_one_circle():
 
 
 @pytest.mark.data
-@pytest.mark.xfail(strict=False, reason=(
-    "known bug (session 9): rec3 cropped 7 px off the bottom and 3 off the right (the crop cuts the ball on "
-    "two sides) is found at (73.6, 71.0) r 71.3 instead of (73.7, 73.4) r 73.3 with this session's package set "
-    "(numpy 2.4.6, scipy 1.17.1, scikit-image 0.26.0, OpenImageIO 3.2.3), also at 070ed63, which passed last "
-    "session: on the lower arc the detector takes an edge 2-4.6 px inside the rim"))
 def test_hand_cropped_bracket_cut_by_the_frame_registers():
+    """rec3 cropped 7 px off the bottom and 3 off the right (the crop cuts the ball on two
+    sides). The frame's inscribed circle starts 3.5 px off and refines to a circle whose lower
+    arc lies on a reflection ring 2-4.6 px inside the rim, (73.6, 71.0) r 71.3; its confidence
+    tied the rim's (0.381 vs 0.375, decided by noise: numpy 2.4.6, scipy 1.17.1, scikit-image
+    0.26.0 picked it). Duplicates are now represented by the circle the photo supports best on
+    a fixed window (0.32 vs 0.20)."""
     m, want = _hand_cropped_brackets()
     assert np.allclose(m.registration.circles[2], want[2], atol=1.5), (m.registration.circles[2], want[2])
-    # measured within 0.4 px last session
+    # measured within 0.3 px: (73.70, 73.17) r 73.02 vs (73.67, 73.45) r 73.32
     assert np.isfinite(np.asarray(m.photo.linear)).all()

@@ -525,6 +525,35 @@ def _outer_gap(r: float, tol: float) -> float:
     return max(0.03 * r, 3.0 * tol)
 
 
+def _same_outline(a: SphereCircle, b: SphereCircle) -> bool:
+    """Two refined circles that are one outline: centres and radii within 5 % of the radius."""
+    return math.hypot(a.cx - b.cx, a.cy - b.cy) <= 0.05 * a.r and abs(a.r - b.r) <= 0.05 * a.r
+
+
+def _merge_duplicates(results: list, circle_score) -> list:
+    """One entry per outline from ``results`` ``(confidence, score, source, _Outline)``, best
+    confidence first.
+
+    Candidates often refine to the same outline; which of them represents it is decided by
+    ``circle_score`` (a circle's support measured on a window fixed by the circle alone), not
+    by the confidence: that is measured on the edges each refinement picked for itself (the
+    weak edges within a pixel or so of its own ellipse), so a refinement that settled partly
+    on a reflection ring a few pixels inside the rim (a start off by more than the coarse
+    tolerance, e.g. the frame's inscribed circle when a crop cuts the ball) scores about as
+    well as the rim itself, and which one wins is noise. Measured on one window both ways,
+    the rim is clearly ahead (a real crop: 0.32 vs 0.20)."""
+    groups: list[list] = []
+    for res in sorted(results, key=lambda t: -t[0]):
+        for grp in groups:
+            if _same_outline(res[3].circle, grp[0][3].circle):
+                grp.append(res)
+                break
+        else:
+            groups.append([res])
+    reps = [max(grp, key=lambda t: circle_score(t[3].circle)) if len(grp) > 1 else grp[0] for grp in groups]
+    return sorted(reps, key=lambda t: -t[0])
+
+
 def detect_sphere(
     image,
     *,
@@ -610,14 +639,7 @@ def detect_sphere(
         results.append((conf, score, src, o))
     if not results:
         raise SphereNotFoundError("no sphere found in the photo (no circular outline); give its outline with --sphere CX,CY,R")
-    # merge duplicates (the same outline from several candidates): keep the best of each
-    results.sort(key=lambda t: -t[0])
-    uniq = []
-    for res in results:
-        c = res[3].circle
-        if all(math.hypot(c.cx - u[3].circle.cx, c.cy - u[3].circle.cy) > 0.05 * c.r or abs(c.r - u[3].circle.r) > 0.05 * c.r
-               for u in uniq):
-            uniq.append(res)
+    uniq = _merge_duplicates(results, lambda c: _circle_confidence(sm, grad, c.cx, c.cy, c.r, num_rays))
     conf, score, src, best = uniq[0]
     bc = best.circle
     if conf < min_confidence:
@@ -659,17 +681,20 @@ def score_circles(image, circles, *, linear: bool = True, num_rays: int = 360, r
     fine, g = _reduce(raw if raw.ndim == 3 else raw[..., None], refine_size)
     sm = gaussian_filter(_encoded(fine, linear), (0.7, 0.7, 0))
     grad = np.gradient(sm.sum(axis=-1))
-    out = []
-    for circle in circles:
-        cx, cy, r = (float(v) / g for v in circle)
-        tol = max(1.0, 0.005 * r)
-        pr = _profiles(sm, cx, cy, 0.96 * r, 1.2 * r + 3 * tol, num_rays, max(0.1, min(0.5 * tol, 0.01 * r)))
-        sup = _support(pr, tol)
-        cov = float(sup[int(np.argmin(np.abs(pr.radii - r)))])
-        rest = sup[pr.radii > r + _outer_gap(r, tol)]
-        outer = float(rest.max()) if len(rest) else 0.0
-        out.append(_confidence(cov, outer, _radial_fraction(grad, cx, cy, r)))
-    return out
+    return [_circle_confidence(sm, grad, *(float(v) / g for v in circle), num_rays) for circle in circles]
+
+
+def _circle_confidence(sm: np.ndarray, grad, cx: float, cy: float, r: float, num_rays: int) -> float:
+    """The confidence (module doc, step 5) of the circle ``(cx, cy, r)`` as given (pixels of
+    the smoothed image ``sm``): ring support at ``r`` less the strongest ring further out, on
+    one profile window ``[0.96 r, 1.2 r]`` that depends on the circle only."""
+    tol = max(1.0, 0.005 * r)
+    pr = _profiles(sm, cx, cy, 0.96 * r, 1.2 * r + 3 * tol, num_rays, max(0.1, min(0.5 * tol, 0.01 * r)))
+    sup = _support(pr, tol)
+    cov = float(sup[int(np.argmin(np.abs(pr.radii - r)))])
+    rest = sup[pr.radii > r + _outer_gap(r, tol)]
+    outer = float(rest.max()) if len(rest) else 0.0
+    return _confidence(cov, outer, _radial_fraction(grad, cx, cy, r))
 
 
 def score_circle(image, circle, *, linear: bool = True, num_rays: int = 360, refine_size: int = 2048) -> float:
