@@ -425,18 +425,24 @@ def shade_ggx_fis(
         acc, _ = _jax.lax.scan(body, jnp.zeros((rows.shape[0], chans), dtype), pts)
         return acc
 
-    # Chunks of points, each taking all its samples before the next: the per-point state
-    # stays in cache instead of streaming the whole frame through memory once per sample
-    # (a 256^2 frame: 1.5x faster, the same image).
     rows = jnp.concatenate([jnp.broadcast_to(gbuf.normal, batch + (3,)), jnp.broadcast_to(gbuf.view, batch + (3,)),
                             shift], -1).reshape(-1, 8)
-    acc = map_blocks(points, rows, _FIS_CHUNK).reshape(batch + (chans,))
-    return acc / per_point * _front(gbuf)
+    # With many samples per point, chunks of points each take all their samples before the
+    # next: the per-point state stays in cache instead of streaming the whole frame through
+    # memory once per sample. With few, the chunks' loop costs more than it saves.
+    if per_point >= _FIS_CHUNK_MIN_SAMPLES:
+        acc = map_blocks(points, rows, _FIS_CHUNK)
+    else:
+        acc = points(rows)
+    return acc.reshape(batch + (chans,)) / per_point * _front(gbuf)
 
 
 _FIS_CHUNK = 4096
-"""Shading points per chunk of :func:`shade_ggx_fis` (measured best of 2048-16384 on a
-2-core x86 CPU)."""
+_FIS_CHUNK_MIN_SAMPLES = 128
+"""Shading points per chunk of :func:`shade_ggx_fis`, and the samples per point from which
+it chunks (measured on a 2-core x86 CPU, 256^2 and 512^2 frames of the rooitou map: at 128
+and 256 samples chunks of 4096 were 1.3-1.5x faster than the whole frame and than chunks of
+2048 or 16384; at 64, 10 % slower)."""
 
 
 def _to_cube(env, size: int | None = None):
