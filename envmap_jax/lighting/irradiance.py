@@ -41,7 +41,6 @@ from jaxtyping import Array, Float, Int
 
 from ..maps import cubemap as _cube
 from ..maps.cubemap import CubeMap
-from ..maps.latlong import LatLong
 from ..maps.sphere import fibonacci_sphere, safe_normalize
 from . import sh as _sh
 from . import quadrature as _quad

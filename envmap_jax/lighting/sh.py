@@ -36,7 +36,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..maps.sphere import safe_normalize
-from .quadrature import blocked_weighted_sum, env_texels, map_layout, texel_geometry, tree_sum
+from .quadrature import blocked_weighted_sum, env_texels, map_layout, texel_geometry
 
 # Older private names, kept for callers outside this package.
 _layout = map_layout

@@ -397,8 +397,7 @@ def shade_ggx_fis(
     # This shading point's share of the set: the part-th run of per_point consecutive points.
     pts = jnp.take(pts.reshape(count, per_point, 3), part, axis=0)
 
-    def points(rows):  # (P, 8): normal, view, shift -> (P, C)
-        n, v, shift = rows[:, 0:3], rows[:, 3:6], rows[:, 6:8]
+    def points(n, v, shift):  # (..., 3), (..., 3), (..., 2) -> (..., C)
         t, b = _frame(n)
         v_local = jnp.stack([_dot(v, t), _dot(v, b), _dot(v, n)], -1)
         nv = jnp.clip(v_local[..., 2], 1e-4, 1.0)
@@ -422,19 +421,19 @@ def shade_ggx_fis(
             l_world = l_local[..., 0:1] * t + l_local[..., 1:2] * b + l_local[..., 2:3] * n
             return acc + weight * sample(l_world, jnp.maximum(lod, 0.0)), None
 
-        acc, _ = _jax.lax.scan(body, jnp.zeros((rows.shape[0], chans), dtype), pts)
+        acc, _ = _jax.lax.scan(body, jnp.zeros(n.shape[:-1] + (chans,), dtype), pts)
         return acc
 
-    rows = jnp.concatenate([jnp.broadcast_to(gbuf.normal, batch + (3,)), jnp.broadcast_to(gbuf.view, batch + (3,)),
-                            shift], -1).reshape(-1, 8)
+    n, v = jnp.broadcast_to(gbuf.normal, batch + (3,)), jnp.broadcast_to(gbuf.view, batch + (3,))
     # With many samples per point, chunks of points each take all their samples before the
     # next: the per-point state stays in cache instead of streaming the whole frame through
     # memory once per sample. With few, the chunks' loop costs more than it saves.
     if per_point >= _FIS_CHUNK_MIN_SAMPLES:
-        acc = map_blocks(points, rows, _FIS_CHUNK)
+        rows = jnp.concatenate([n, v, shift], -1).reshape(-1, 8)
+        acc = map_blocks(lambda r: points(r[:, 0:3], r[:, 3:6], r[:, 6:8]), rows, _FIS_CHUNK).reshape(batch + (chans,))
     else:
-        acc = points(rows)
-    return acc.reshape(batch + (chans,)) / per_point * _front(gbuf)
+        acc = points(n, v, shift)
+    return acc / per_point * _front(gbuf)
 
 
 _FIS_CHUNK = 4096
