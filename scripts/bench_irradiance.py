@@ -17,11 +17,14 @@ Targets: order-2 projection of a 6 x 128^2 map plus evaluation at 6 x 32^2 norma
 ``--protocol``: the set-up of issue 13's diffuse target instead: every map area-averaged
 to 128 x 256 (and the procedural sky with suns of 1e5 and 3e5), 3000 Fibonacci normals,
 ``auto``'s structure chosen outside jit and its fit + evaluation jitted with the map as
-the argument, beside order-2 SH jitted the same way (``sh_project``, which projects a
+the argument and the 3000 normals fixed (constants of the program, as the structure is),
+beside order-2 SH jitted the same way (``sh_project``, which projects a
 lat-long map separably: a row DFT, then sums over the rows), and beside order-2 SH as the
 dense texel sum of earlier rounds (a (T, 9) constant times the map). Target: <= 0.5 %
 mean, <= 2 % max error at <= 3x the time of order-2 SH (the separable one). Also records
-the time ``irradiance_auto`` takes to choose (numpy, outside jit). Writes
+the time ``irradiance_auto`` takes to choose (numpy, outside jit), the first call
+(compilation included), and both again with the normals as an argument of the program
+(``normals_as_argument``: nothing about them known when it is built). Writes
 bench_irradiance_protocol.json.
 
 Usage: ``python scripts/bench_irradiance.py [--maps N] [--quick] [--protocol] [--out results/]``.
@@ -196,8 +199,9 @@ def bench_protocol(out: Path, repeats: int = 15) -> list:
         maps[f"procedural_sun_{sun:.0e}"] = np.asarray(pr.procedural_sky(128, "latlong", sky=sky).image, np.float64)
     rows = []
     print("| map | auto chose | lights | order-2 SH (ms) | order-2 SH, dense texel sum (ms) | auto (ms) | ratio | "
-          "auto mean / max err (%) | SH2 mean / max err (%) | choice (s) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "auto mean / max err (%) | SH2 mean / max err (%) | choice (s) | auto first call (s) | "
+          "normals as an argument: SH2 / auto (ms) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, img in maps.items():
         ref = reference_latlong(img, normals_np, factor=1, keep=0)
         image = jnp.asarray(img, jnp.float32)
@@ -215,7 +219,14 @@ def bench_protocol(out: Path, repeats: int = 15) -> list:
         fn = jax.jit(lambda im: lt.fit_irradiance_model(LatLong(im), d["num_texel_lights"], max(d["order"], 0), None,
                                                          d["grid_face_size"], clusters=model.clusters,
                                                          light_texels=model.light_texels)(nj))
-        ea, ta, _ = timed(fn, image, repeats=repeats)
+        ea, ta, ca = timed(fn, image, repeats=repeats)
+        # The same with the normals as an argument (not known when the program is built).
+        fn_arg = jax.jit(lambda im, n: lt.fit_irradiance_model(LatLong(im), d["num_texel_lights"], max(d["order"], 0),
+                                                               None, d["grid_face_size"], clusters=model.clusters,
+                                                               light_texels=model.light_texels)(n))
+        sh2_arg = jax.jit(lambda im, n: lt.sh_irradiance(lt.sh_project(LatLong(im), 2), n))
+        _, ta_arg, ca_arg = timed(fn_arg, image, nj, repeats=repeats)
+        _, t2_arg, _ = timed(sh2_arg, image, nj, repeats=repeats)
         (m2, x2), (ma, xa) = errors(e2, ref), errors(ea, ref)
         chose = (f"{d['family']} K={d['num_texel_lights']} b={d['light_block']} "
                  + (f"grid {d['grid_face_size']}" if d["grid_face_size"] else f"L={d['order']}"))
@@ -225,11 +236,16 @@ def bench_protocol(out: Path, repeats: int = 15) -> list:
                "sh2_dense_s": t2d, "time_ratio_vs_sh2": ta / t2, "time_ratio_vs_sh2_dense": ta / t2d,
                "err_mean": ma, "err_max": xa, "sh2_err_mean": m2, "sh2_err_max": x2,
                "cost_model_ratio": d["cost_ratio_vs_sh2"], "est_max": d["est_max"], "status": d["status"],
-               "choice_s": choice_s}
+               "choice_s": choice_s, "auto_first_call_s": ca, "normals_as_argument": {
+                   "sh2_s": t2_arg, "auto_s": ta_arg, "time_ratio_vs_sh2": ta_arg / t2_arg, "auto_first_call_s": ca_arg}}
         rows.append(row)
         print(f"| {name} | {chose} | {model.num_lights} | {t2 * 1e3:.3f} | {t2d * 1e3:.3f} | {ta * 1e3:.3f} | "
-              f"{ta / t2:.2f} | {ma * 100:.3f} / {xa * 100:.2f} | {m2 * 100:.2f} / {x2 * 100:.1f} | {choice_s:.2f} |",
-              flush=True)
+              f"{ta / t2:.2f} | {ma * 100:.3f} / {xa * 100:.2f} | {m2 * 100:.2f} / {x2 * 100:.1f} | {choice_s:.2f} | "
+              f"{ca:.2f} | {t2_arg * 1e3:.3f} / {ta_arg * 1e3:.3f} ({ta_arg / t2_arg:.1f}x) |", flush=True)
+    met_arg = sum(r["normals_as_argument"]["time_ratio_vs_sh2"] <= 3.0 for r in rows)
+    print(f"normals as an argument: within 3x order-2 SH on {met_arg} of {len(rows)}, ratio "
+          f"{min(r['normals_as_argument']['time_ratio_vs_sh2'] for r in rows):.1f}-"
+          f"{max(r['normals_as_argument']['time_ratio_vs_sh2'] for r in rows):.1f}")
     met = [r for r in rows if r["err_mean"] <= 0.005 and r["err_max"] <= 0.02 and r["time_ratio_vs_sh2"] <= 3.0]
     print(f"\naccuracy met on {sum(r['err_mean'] <= 0.005 and r['err_max'] <= 0.02 for r in rows)} of {len(rows)}; "
           f"accuracy and <= 3x order-2 SH on {len(met)} of {len(rows)}; time ratio "

@@ -510,3 +510,16 @@ def test_auto_meets_the_diffuse_target_on_every_map_and_its_structure_refits_und
     assert not bad, bad  # measured: mean 0.007-0.104 %, max 0.59-1.11 %
     # the structure follows the map: several orders and light counts, not one fixed choice
     assert len({c[2] for c in chosen.values()}) >= 3 and len({c[0] for c in chosen.values()}) >= 3, chosen
+
+
+def test_high_order_model_at_fixed_and_traced_normals_agree():
+    """Normals known when the program is built get their basis from numpy (a constant);
+    traced normals run the band recurrence: the same irradiance."""
+    img = np.asarray(procedural_sky(16, "latlong").image, np.float32)
+    model = lt.fit_irradiance_model(LatLong(jnp.asarray(img)), 0, 16, light_texels=lt.texel_blocks("latlong", img.shape[:2], 1)[:4])
+    n = jnp.asarray(fibonacci_sphere(300), jnp.float32)
+    fixed = np.asarray(jax.jit(lambda: model(n))())
+    traced = np.asarray(jax.jit(lambda nn: model(nn))(n))
+    eager = np.asarray(model(n))
+    assert np.allclose(fixed, traced, rtol=2e-5, atol=2e-5 * np.abs(fixed).max())
+    assert np.allclose(eager, traced, rtol=2e-5, atol=2e-5 * np.abs(fixed).max())

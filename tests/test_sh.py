@@ -229,3 +229,32 @@ def test_separable_projection_selected_bands_gradient_and_limits():
     assert np.abs(g[..., 1] - want).max() <= 1e-6 * np.abs(want).max() and not g[..., 0].any()
     with pytest.raises(ValueError, match="at least 34 texels wide"):
         project_latlong(img, 17)
+
+
+@pytest.mark.parametrize("order", [9, 16, 32])
+def test_high_orders_loop_over_bands_and_match_float64(order):
+    """Above order 8, ``sh_eval`` and ``sh_reconstruct`` run the recurrence as one loop over
+    the bands (compile time independent of the order): the same functions, poles and the
+    zero vector included; the gradient with respect to the direction matches central
+    differences (float64)."""
+    from envmap_jax.lighting.sh import sh_eval64
+
+    d = np.concatenate([fibonacci_sphere(400), [[0, 0, 1], [0, 0, -1], [1, 0, 0], [0, 0, 0]]])
+    unit = d.copy()
+    unit[-1] = [0, 0, 1]  # the zero vector reads as +Z (sh_eval's contract)
+    ref = sh_eval64(order, unit)
+    with jax.enable_x64(True):
+        got = np.asarray(sh_eval(order, jnp.asarray(d)))
+        assert np.abs(got - ref).max() <= 1e-12 * np.abs(ref).max()
+        c = np.random.default_rng(order).normal(size=((order + 1) ** 2, 2))
+        rec = np.asarray(sh_reconstruct(jnp.asarray(c), jnp.asarray(d)))
+        assert np.abs(rec - ref @ c).max() <= 1e-12 * np.abs(ref @ c).max()
+        f = lambda v: sh_reconstruct(jnp.asarray(c), v)[..., 0]  # noqa: E731
+        v0 = jnp.asarray([0.3, -0.5, 0.8])
+        g = np.asarray(jax.grad(f)(v0))
+        eps = 1e-6
+        fd = [(float(f(v0.at[i].add(eps))) - float(f(v0.at[i].add(-eps)))) / (2 * eps) for i in range(3)]
+        assert np.allclose(g, fd, rtol=1e-6, atol=1e-8 * np.abs(g).max())
+    got32 = np.asarray(sh_eval(order, jnp.asarray(d, jnp.float32)))
+    assert np.abs(got32 - ref).max() <= 1e-5 * np.abs(ref).max()
+    assert np.isfinite(got32).all()

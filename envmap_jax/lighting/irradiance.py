@@ -53,6 +53,7 @@ from .sh import (
     sh_eval,
     sh_order_of,
     sh_project,
+    sh_reconstruct,
     sh_window,
     zonal_kernel_coeffs,
 )
@@ -122,6 +123,8 @@ def sh_irradiance(
     """``E(n) = sum_lm A_l w_l L_lm Y_lm(n)`` from radiance SH ``coeffs`` (Ramamoorthi-Hanrahan)."""
     e = irradiance_sh_coeffs(coeffs, window)
     order = sh_order_of(coeffs.shape[0])
+    if order > _sh._UNROLLED_MAX_ORDER:
+        return sh_reconstruct(e, normals)
     sel = _irradiance_bands(order)
     basis = sh_eval(order, normals).astype(coeffs.dtype)[..., sel]
     return jnp.einsum("...k,kc->...c", basis, e[sel])
@@ -230,7 +233,11 @@ class IrradianceModel(eqx.Module):
     light_texels: Int[Array, "K B"] | None = None
 
     def __call__(self, normals: Float[Array, "... 3"]) -> Float[Array, "... C"]:
-        return eval_irradiance_model(self, normals)
+        if any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves((self, normals))):
+            return eval_irradiance_model(self, normals)  # inside a trace: fixed normals stay fixed
+        # Eagerly, one compiled program (order 24's basis alone is ~2000 small operations,
+        # each compiled on first use); the report is left out of its key.
+        return _eval_compiled(dataclasses.replace(self, report=()), normals)
 
     @property
     def num_lights(self) -> int:
@@ -264,7 +271,12 @@ def eval_irradiance_model(model: IrradianceModel, normals: Float[Array, "... 3"]
     """Evaluate an :class:`IrradianceModel` at unit normals (jit/grad-able)."""
     normals = jnp.asarray(normals)
     out = None
-    if model.order >= 0:
+    if model.order > _sh._UNROLLED_MAX_ORDER and not _fixed_normals(normals, model.order):
+        out = sh_reconstruct(model.sh, normals)
+    elif model.order > _sh._UNROLLED_MAX_ORDER:
+        out = jnp.einsum("...k,kc->...c", _fixed_basis(normals, model.order).astype(model.sh.dtype),
+                         model.sh[_irradiance_bands(model.order)])
+    elif model.order >= 0:
         sel = _irradiance_bands(model.order)
         basis = sh_eval(model.order, normals).astype(model.sh.dtype)[..., sel]
         out = jnp.einsum("...k,kc->...c", basis, model.sh[sel])
@@ -275,6 +287,30 @@ def eval_irradiance_model(model: IrradianceModel, normals: Float[Array, "... 3"]
     if out is None:
         out = jnp.zeros(normals.shape[:-1] + (model.sh.shape[-1],), model.sh.dtype)
     return out
+
+
+_eval_compiled = jax.jit(eval_irradiance_model)
+
+_FIXED_BASIS_MAX = 1 << 22
+"""Floats of the largest basis at fixed normals that :func:`eval_irradiance_model` builds
+in numpy (16 MB); above it, the band recurrence runs in the program."""
+
+
+def _fixed_normals(normals, order: int) -> bool:
+    """Normals known when the program is built (not traced: a constant of the program), few
+    enough for their basis to be a constant of it."""
+    return (not isinstance(normals, jax.core.Tracer)
+            and int(np.prod(np.shape(normals)[:-1])) * len(_irradiance_bands(order)) <= _FIXED_BASIS_MAX)
+
+
+def _fixed_basis(normals, order: int) -> np.ndarray:
+    """The irradiance bands' basis at fixed normals, in float64 numpy (what XLA's constant
+    folding would compute, in a fraction of its compile time: order 32 at 3000 normals took
+    it 25 s), then float32: (..., bands)."""
+    d = np.asarray(normals, np.float64)
+    nrm = np.linalg.norm(d, axis=-1, keepdims=True)
+    d = np.where(nrm > 0, d / np.where(nrm > 0, nrm, 1.0), np.array([0.0, 0.0, 1.0]))
+    return np.asarray(_sh.sh_eval64(order, d)[..., _irradiance_bands(order)], np.float32)
 
 
 @functools.lru_cache(maxsize=32)

@@ -131,8 +131,67 @@ def sh_eval(order: int, dirs: Float[Array, "... 3"]) -> Float[Array, "... K"]:
     recurrence is the stable normalised one (module doc). Differentiable everywhere.
     """
     d = safe_normalize(jnp.asarray(dirs))
+    if int(order) > _UNROLLED_MAX_ORDER:
+        return _sh_basis_scan(int(order), d[..., 0], d[..., 1], d[..., 2])
     basis = _sh_basis(int(order), d[..., 0], d[..., 1], d[..., 2], jnp)
     return jnp.stack(basis, axis=-1)
+
+
+_UNROLLED_MAX_ORDER = 8
+"""Up to this order :func:`sh_eval` writes the recurrence out term by term; above it, one
+loop over the bands (written out, order 24's ~2000 operations took XLA 12.7 s to compile
+as one program)."""
+
+
+@functools.lru_cache(maxsize=16)
+def _band_recurrence(order: int):
+    """Per band ``l`` and order ``m`` (arrays (L+1, L+1)) the coefficients of
+    ``Q_l^m = A (z Q_{l-1}^m - B Q_{l-2}^m) + C``: the three-term recurrence for ``m < l - 1``,
+    ``Q_{m+1}^m = sqrt(2m + 3) z Q_m^m``, the seed ``Q_m^m = C`` and 0 for ``m > l``."""
+    n = order + 1
+    a, b, c = np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, n))
+    q_mm = 1.0 / np.sqrt(4.0 * np.pi)
+    for m in range(n):
+        if m > 0:
+            q_mm *= np.sqrt((2.0 * m + 1.0) / (2.0 * m))
+        c[m, m] = q_mm
+        if m + 1 < n:
+            a[m + 1, m] = np.sqrt(2.0 * m + 3.0)
+        for l in range(m + 2, n):
+            a[l, m] = np.sqrt((4.0 * l * l - 1.0) / (l * l - m * m))
+            b[l, m] = np.sqrt(((l - 1.0) ** 2 - m * m) / (4.0 * (l - 1.0) ** 2 - 1.0))
+    # out[l, L + m] is Y_l^m: its flat index l^2 + l + m
+    flat = np.array([l * (2 * order + 1) + order + m for l in range(n) for m in range(-l, l + 1)])
+    return a, b, c, flat
+
+
+def _sh_basis_scan(order: int, x, y, z):
+    """:func:`_sh_basis` as one ``lax.scan`` over the bands, all ``m`` at once: (..., (L+1)^2)."""
+    a, b, c, flat = _band_recurrence(order)
+    dtype = z.dtype
+    # Re/Im (x + i y)^m for m = 0..L, by a scan too (the same products as _sh_basis).
+    def power(carry, _):
+        cr, ci = carry
+        return (cr * x - ci * y, ci * x + cr * y), (cr, ci)
+
+    _, (cm, sm) = jax.lax.scan(power, (jnp.ones_like(z), jnp.zeros_like(z)), None, length=order + 1)
+    cm, sm = jnp.moveaxis(cm, 0, -1), jnp.moveaxis(sm, 0, -1)  # (..., M)
+    scale = jnp.asarray(np.where(np.arange(order + 1) > 0, np.sqrt(2.0), 1.0), dtype)
+    zz = z[..., None]
+
+    def band(carry, coef):
+        q1, q2 = carry
+        al, bl, cl = coef
+        q = al * (zz * q1 - bl * q2) + cl
+        cos_part = scale * q * cm  # m = 0..L
+        sin_part = (scale * q * sm)[..., :0:-1]  # m = L..1, for -m
+        return (q, q1), jnp.concatenate([sin_part, cos_part], axis=-1)  # index L + m
+
+    zeros = jnp.zeros(z.shape + (order + 1,), dtype)
+    coefs = tuple(jnp.asarray(v, dtype) for v in (a, b, c))
+    _, rows = jax.lax.scan(band, (zeros, zeros), coefs)  # (L+1, ..., 2L+1)
+    rows = jnp.moveaxis(rows, 0, -2).reshape(z.shape + (-1,))
+    return rows[..., flat]
 
 
 def sh_eval64(order: int, dirs: np.ndarray) -> np.ndarray:
@@ -316,9 +375,55 @@ def sh_project_samples(
 
 
 def sh_reconstruct(coeffs: Float[Array, "K C"], dirs: Float[Array, "... 3"]) -> Float[Array, "... C"]:
-    """``f(w) = sum_k coeffs_k Y_k(w)`` at ``dirs`` (order inferred from ``coeffs.shape[0]``)."""
+    """``f(w) = sum_k coeffs_k Y_k(w)`` at ``dirs`` (order inferred from ``coeffs.shape[0]``).
+
+    Above order 8 the sum is taken band by band inside the recurrence (:func:`_sh_sum_scan`),
+    without forming the (..., (L+1)^2) basis."""
     order = sh_order_of(coeffs.shape[0])
+    if order > _UNROLLED_MAX_ORDER:
+        d = safe_normalize(jnp.asarray(dirs)).astype(coeffs.dtype)
+        return _sh_sum_scan(order, coeffs, d[..., 0], d[..., 1], d[..., 2])
     return jnp.einsum("...k,kc->...c", sh_eval(order, dirs).astype(coeffs.dtype), coeffs)
+
+
+def _sh_sum_scan(order: int, coeffs, x, y, z):
+    """``sum_lm c_lm Y_l^m(x, y, z)``, (..., C): one ``lax.scan`` over the bands carrying
+    ``Q_{l-1}^m, Q_{l-2}^m`` for all m and the running sum; per band two (P, M) x (M, C)
+    products (the ``+m`` and ``-m`` terms)."""
+    a, b, c, _ = _band_recurrence(order)
+    n = order + 1
+    dtype = coeffs.dtype
+    batch = z.shape
+    x, y, z = (u.reshape(-1) for u in (x, y, z))
+
+    def power(carry, _):
+        cr, ci = carry
+        return (cr * x - ci * y, ci * x + cr * y), (cr, ci)
+
+    _, (cm, sm) = jax.lax.scan(power, (jnp.ones_like(z), jnp.zeros_like(z)), None, length=n)
+    scale = np.where(np.arange(n) > 0, np.sqrt(2.0), 1.0)[:, None]
+    t_cos, t_sin = (jnp.asarray(scale, dtype) * cm).T, (jnp.asarray(scale, dtype) * sm).T  # (P, M)
+    # Coefficients per band and m: cos part c_{l,m} (0 <= m <= l), sin part c_{l,-m} (1 <= m <= l).
+    ls, ms = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    pad = coeffs.shape[0]
+    i_cos = np.where(ms <= ls, ls * ls + ls + ms, pad)
+    i_sin = np.where((ms >= 1) & (ms <= ls), ls * ls + ls - ms, pad)
+    padded = jnp.concatenate([coeffs, jnp.zeros((1, coeffs.shape[1]), dtype)])
+    c_cos, c_sin = padded[i_cos], padded[i_sin]  # (L+1, M, C)
+    zz = z[:, None]
+
+    def band(carry, per_band):
+        q1, q2, acc = carry
+        al, bl, cl, cc, cs = per_band
+        q = al * (zz * q1 - bl * q2) + cl
+        acc = acc + (q * t_cos) @ cc + (q * t_sin) @ cs
+        return (q, q1, acc), None
+
+    zeros = jnp.zeros((z.shape[0], n), dtype)
+    acc0 = jnp.zeros((z.shape[0], coeffs.shape[1]), dtype)
+    per_band = tuple(jnp.asarray(v, dtype) for v in (a, b, c)) + (c_cos, c_sin)
+    (_, _, acc), _ = jax.lax.scan(band, (zeros, zeros, acc0), per_band)
+    return acc.reshape(batch + (coeffs.shape[1],))
 
 
 # --------------------------------------------------------------------------------------
