@@ -605,7 +605,8 @@ def irradiance_auto(
     projection at the highest order minus the lights' own, the grid family's from the
     cell moments.
     The cheapest candidate (cost model: one pass over the map plus ``num_normals``
-    evaluations, see ``_auto_cost``) whose estimate is within ``safety`` x the targets and
+    evaluations at normals fixed when the program is built, see ``_auto_cost``; at normals
+    that are an argument of the program, orders above 8 cost more) whose estimate is within ``safety`` x the targets and
     whose cost is within ``max_cost_ratio`` x order-2 SH is taken; else the cheapest that
     meets the targets; else the most accurate. Needs a concrete map (call outside jit);
     the fitted model is differentiable in the map (:func:`fit_irradiance_model`).
