@@ -523,3 +523,14 @@ def test_high_order_model_at_fixed_and_traced_normals_agree():
     eager = np.asarray(model(n))
     assert np.allclose(fixed, traced, rtol=2e-5, atol=2e-5 * np.abs(fixed).max())
     assert np.allclose(eager, traced, rtol=2e-5, atol=2e-5 * np.abs(fixed).max())
+
+
+def test_auto_orders_follow_the_map_and_an_order_it_cannot_hold_is_refused():
+    env = procedural_sky(16, "latlong")  # 16 x 32: rows resolve |m| <= 16
+    orders = {c["order"] for c in lt.irradiance_auto(env, num_normals=100).describe()["candidates"]}
+    assert max(orders) == 16 and 24 not in orders
+    with pytest.raises(ValueError, match="at least 48 texels wide"):
+        lt.irradiance_auto(env, orders=(24,))
+    cube = procedural_sky(8)  # cube maps: the default search stops at order 8, a given order is honoured
+    assert max(c["order"] for c in lt.irradiance_auto(cube, num_normals=50).describe()["candidates"]) == 8
+    assert lt.irradiance_auto(cube, orders=(10,), num_normals=50).describe()["order"] == 10

@@ -575,7 +575,7 @@ def irradiance_auto(
     safety: float = 0.5,
     max_cost_ratio: float = 3.0,
     num_normals: int = _AUTO_REF_NORMALS,
-    orders: tuple[int, ...] = AUTO_ORDERS,
+    orders: tuple[int, ...] | None = None,
     light_counts: tuple[int, ...] = AUTO_LIGHTS,
     grids: tuple[int, ...] | None = None,
     grid_light_counts: tuple[int, ...] = AUTO_GRID_LIGHTS,
@@ -593,9 +593,9 @@ def irradiance_auto(
     at most ``max_split_lights``, with their exact cap irradiance, + order-L SH of the
     residual; estimated the same way),
     ``sh`` (the K brightest b x b blocks of texels, ranked by power, for b in ``blocks``,
-    as :func:`block_lights` (exact texel lights for b = 1) + order-L SH of the rest; lat-long
-    maps reach order 32 through the separable projection, cube maps stop at
-    ``AUTO_CUBE_MAX_ORDER``) and ``grid`` (the K brightest texels + :func:`grid_lights` of
+    as :func:`block_lights` (exact texel lights for b = 1) + order-L SH of the rest, L in
+    ``orders``: by default ``AUTO_ORDERS``, up to 32 on lat-long maps (the separable
+    projection), up to ``AUTO_CUBE_MAX_ORDER`` on cube maps) and ``grid`` (the K brightest texels + :func:`grid_lights` of
     the rest on a cube grid of face s).
     Each candidate's error is *estimated* at ``num_probes`` Fibonacci normals (and 8 on the
     horizon of each of the 64 brightest blocks of every b > 1, where block lights err) against a
@@ -675,7 +675,12 @@ def irradiance_auto(
 
     rows = []
     separable = kind == "latlong"
-    orders = tuple(sorted(o for o in orders if (o <= shape[1] // 2 if separable else o <= AUTO_CUBE_MAX_ORDER))) or (2,)
+    if orders is None:  # the default search: what the rows resolve, cube maps to AUTO_CUBE_MAX_ORDER
+        orders = tuple(o for o in AUTO_ORDERS if (o <= shape[1] // 2 if separable else o <= AUTO_CUBE_MAX_ORDER))
+    if separable and max(orders) > shape[1] // 2:
+        raise ValueError(f"SH order {max(orders)} needs a lat-long map at least {2 * max(orders)} texels wide; "
+                         f"this one is {shape[1]}")
+    orders = tuple(sorted(int(o) for o in orders))
     lmax = max(orders)
     if separable:
         c_full = _sh.project_latlong64(vals64.reshape(shape + (vals64.shape[1],)), lmax)
