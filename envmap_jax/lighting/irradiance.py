@@ -123,7 +123,7 @@ def sh_irradiance(
     """``E(n) = sum_lm A_l w_l L_lm Y_lm(n)`` from radiance SH ``coeffs`` (Ramamoorthi-Hanrahan)."""
     e = irradiance_sh_coeffs(coeffs, window)
     order = sh_order_of(coeffs.shape[0])
-    if order > _sh._UNROLLED_MAX_ORDER:
+    if order > _sh.UNROLLED_MAX_ORDER:
         return sh_reconstruct(e, normals)
     sel = _irradiance_bands(order)
     basis = sh_eval(order, normals).astype(coeffs.dtype)[..., sel]
@@ -271,9 +271,9 @@ def eval_irradiance_model(model: IrradianceModel, normals: Float[Array, "... 3"]
     """Evaluate an :class:`IrradianceModel` at unit normals (jit/grad-able)."""
     normals = jnp.asarray(normals)
     out = None
-    if model.order > _sh._UNROLLED_MAX_ORDER and not _fixed_normals(normals, model.order):
+    if model.order > _sh.UNROLLED_MAX_ORDER and not _fixed_normals(normals, model.order):
         out = sh_reconstruct(model.sh, normals)
-    elif model.order > _sh._UNROLLED_MAX_ORDER:
+    elif model.order > _sh.UNROLLED_MAX_ORDER:
         out = jnp.einsum("...k,kc->...c", _fixed_basis(normals, model.order).astype(model.sh.dtype),
                          model.sh[_irradiance_bands(model.order)])
     elif model.order >= 0:

@@ -49,6 +49,7 @@ __all__ = [
     "sh_eval",
     "sh_project",
     "project_latlong",
+    "UNROLLED_MAX_ORDER",
     "project_latlong64",
     "latlong_projection",
     "LatLongProjection",
@@ -131,13 +132,13 @@ def sh_eval(order: int, dirs: Float[Array, "... 3"]) -> Float[Array, "... K"]:
     recurrence is the stable normalised one (module doc). Differentiable everywhere.
     """
     d = safe_normalize(jnp.asarray(dirs))
-    if int(order) > _UNROLLED_MAX_ORDER:
+    if int(order) > UNROLLED_MAX_ORDER:
         return _sh_basis_scan(int(order), d[..., 0], d[..., 1], d[..., 2])
     basis = _sh_basis(int(order), d[..., 0], d[..., 1], d[..., 2], jnp)
     return jnp.stack(basis, axis=-1)
 
 
-_UNROLLED_MAX_ORDER = 8
+UNROLLED_MAX_ORDER = 8
 """Up to this order :func:`sh_eval` writes the recurrence out term by term; above it, one
 loop over the bands (written out, order 24's ~2000 operations took XLA 12.7 s to compile
 as one program)."""
@@ -380,7 +381,7 @@ def sh_reconstruct(coeffs: Float[Array, "K C"], dirs: Float[Array, "... 3"]) -> 
     Above order 8 the sum is taken band by band inside the recurrence (:func:`_sh_sum_scan`),
     without forming the (..., (L+1)^2) basis."""
     order = sh_order_of(coeffs.shape[0])
-    if order > _UNROLLED_MAX_ORDER:
+    if order > UNROLLED_MAX_ORDER:
         d = safe_normalize(jnp.asarray(dirs)).astype(coeffs.dtype)
         return _sh_sum_scan(order, coeffs, d[..., 0], d[..., 1], d[..., 2])
     return jnp.einsum("...k,kc->...c", sh_eval(order, dirs).astype(coeffs.dtype), coeffs)
