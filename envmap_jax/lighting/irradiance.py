@@ -305,8 +305,7 @@ def _fixed_normals(normals, order: int) -> bool:
 
 def _fixed_basis(normals, order: int) -> np.ndarray:
     """The irradiance bands' basis at fixed normals, in float64 numpy (what XLA's constant
-    folding would compute, in a fraction of its compile time: order 32 at 3000 normals took
-    it 25 s), then float32: (..., bands)."""
+    folding would compute, in a fraction of its compile time), then float32: (..., bands)."""
     d = np.asarray(normals, np.float64)
     nrm = np.linalg.norm(d, axis=-1, keepdims=True)
     d = np.where(nrm > 0, d / np.where(nrm > 0, nrm, 1.0), np.array([0.0, 0.0, 1.0]))
@@ -524,10 +523,9 @@ _AUTO_REF_NORMALS = 6 * 32 * 32
 def _auto_cost(t: int, num_lights: int, order: int, grid: int, n_eval: int, rows: int = 0, block: int = 1) -> float:
     """Cost of fitting (one pass over the map) plus ``n_eval`` evaluations, in multiply-adds.
 
-    ``rows`` > 0: a lat-long map of that many rows projected separably. Its cost is
-    calibrated on measured times (128 x 256 maps, 3000 normals, orders 2-32, 0-256 lights
-    of 1 or 16 texels, a 2-core x86 CPU; within 0.35 of the measured ratio to order-2 SH):
-    the pass over the map costs as much as ~130 multiply-adds per texel (the row DFT is
+    ``rows`` > 0: a lat-long map of that many rows projected separably, with weights
+    fitted to measured times (scripts/bench_irradiance.py --protocol; fixed normals): the
+    pass over the map costs as much as ~130 multiply-adds per texel (the row DFT is
     memory-bound), zeroing the light texels in a copy ~50 per texel, and each normal pays
     its ``(L+1)^2`` basis functions and ~2.4 per light. Otherwise the projection costs
     ``t x bands``; evaluating the bands used plus about 2 per directional light and 20

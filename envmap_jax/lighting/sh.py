@@ -140,8 +140,8 @@ def sh_eval(order: int, dirs: Float[Array, "... 3"]) -> Float[Array, "... K"]:
 
 UNROLLED_MAX_ORDER = 8
 """Up to this order :func:`sh_eval` writes the recurrence out term by term; above it, one
-loop over the bands (written out, order 24's ~2000 operations took XLA 12.7 s to compile
-as one program)."""
+loop over the bands (written out, the ~(L+1)^2 operations of a high order take XLA far
+longer to compile as one program than to run)."""
 
 
 @functools.lru_cache(maxsize=16)

@@ -439,9 +439,7 @@ def shade_ggx_fis(
 _FIS_CHUNK = 4096
 _FIS_CHUNK_MIN_SAMPLES = 128
 """Shading points per chunk of :func:`shade_ggx_fis`, and the samples per point from which
-it chunks (measured on a 2-core x86 CPU, 256^2 and 512^2 frames of the rooitou map: at 128
-and 256 samples chunks of 4096 were 1.3-1.5x faster than the whole frame and than chunks of
-2048 or 16384; at 64, 10 % slower)."""
+it chunks (chosen by measurement: README, the glossy speed row)."""
 
 
 def _to_cube(env, size: int | None = None):
