@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ..maps.sphere import safe_normalize
+from ..maps.sphere import fibonacci_sphere, safe_normalize
 from .quadrature import blocked_weighted_sum, env_texels, map_layout, texel_geometry
 
 # Older private names, kept for callers outside this package.
@@ -166,17 +166,22 @@ def _band_recurrence(order: int):
     return a, b, c, flat
 
 
-def _sh_basis_scan(order: int, x, y, z):
-    """:func:`_sh_basis` as one ``lax.scan`` over the bands, all ``m`` at once: (..., (L+1)^2)."""
-    a, b, c, flat = _band_recurrence(order)
-    dtype = z.dtype
-    # Re/Im (x + i y)^m for m = 0..L, by a scan too (the same products as _sh_basis).
+def _sectoral(x, y, z, n: int):
+    """Re and Im of ``(x + i y)^m`` for m = 0..n-1 by a scan (the products of :func:`_sh_basis`):
+    two (n, ...) arrays."""
     def power(carry, _):
         cr, ci = carry
         return (cr * x - ci * y, ci * x + cr * y), (cr, ci)
 
-    _, (cm, sm) = jax.lax.scan(power, (jnp.ones_like(z), jnp.zeros_like(z)), None, length=order + 1)
-    cm, sm = jnp.moveaxis(cm, 0, -1), jnp.moveaxis(sm, 0, -1)  # (..., M)
+    _, (cm, sm) = jax.lax.scan(power, (jnp.ones_like(z), jnp.zeros_like(z)), None, length=n)
+    return cm, sm
+
+
+def _sh_basis_scan(order: int, x, y, z):
+    """:func:`_sh_basis` as one ``lax.scan`` over the bands, all ``m`` at once: (..., (L+1)^2)."""
+    a, b, c, flat = _band_recurrence(order)
+    dtype = z.dtype
+    cm, sm = (jnp.moveaxis(u, 0, -1) for u in _sectoral(x, y, z, order + 1))  # (..., M)
     scale = jnp.asarray(np.where(np.arange(order + 1) > 0, np.sqrt(2.0), 1.0), dtype)
     zz = z[..., None]
 
@@ -301,7 +306,7 @@ def latlong_projection(height: int, width: int, order: int, bands: tuple[int, ..
         legendre[mu, : len(ks), height:] = ab[..., 1].T
         slot[ks] = mu * slots + np.arange(len(ks))
     # Native from standard: Y(P w) = D Y(w) per band, so c_native = D c_standard.
-    probe = _fibonacci64(max(64, 4 * (2 * order + 1)))
+    probe = fibonacci_sphere(max(64, 4 * (2 * order + 1)))
     width_b = 2 * max(bands) + 1
     rotation = np.zeros((len(bands), width_b, width_b))
     band_index = -np.ones((len(bands), width_b), np.int64)
@@ -315,14 +320,6 @@ def latlong_projection(height: int, width: int, order: int, bands: tuple[int, ..
         start += len(idx)
     return LatLongProjection(np.exp(-1j * np.pi * np.arange(order + 1) / width), legendre, slot, rotation,
                              band_index, coeffs)
-
-
-def _fibonacci64(n: int) -> np.ndarray:
-    k = np.arange(n) + 0.5
-    z = 1.0 - 2.0 * k / n
-    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
-    phi = k * np.pi * (3.0 - np.sqrt(5.0))
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
 
 
 def project_latlong(
@@ -397,11 +394,7 @@ def _sh_sum_scan(order: int, coeffs, x, y, z):
     batch = z.shape
     x, y, z = (u.reshape(-1) for u in (x, y, z))
 
-    def power(carry, _):
-        cr, ci = carry
-        return (cr * x - ci * y, ci * x + cr * y), (cr, ci)
-
-    _, (cm, sm) = jax.lax.scan(power, (jnp.ones_like(z), jnp.zeros_like(z)), None, length=n)
+    cm, sm = _sectoral(x, y, z, n)
     scale = np.where(np.arange(n) > 0, np.sqrt(2.0), 1.0)[:, None]
     t_cos, t_sin = (jnp.asarray(scale, dtype) * cm).T, (jnp.asarray(scale, dtype) * sm).T  # (P, M)
     # Coefficients per band and m: cos part c_{l,m} (0 <= m <= l), sin part c_{l,-m} (1 <= m <= l).
