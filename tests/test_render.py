@@ -8,15 +8,19 @@ import pytest
 import jax
 import jax.numpy as jnp
 import trimesh
+from scipy.ndimage import map_coordinates
 
 from envmap_jax.errors import CameraError, MaterialError, MeshError, ShapeError
 from envmap_jax.maps.cubemap import CubeMap, texel_directions
 from envmap_jax.maps.latlong import LatLong, uv_to_dir
 from envmap_jax.maps.lookup import lookup
+from envmap_jax.maps.procedural import procedural_sky
+from envmap_jax.maps.convert import to_cube
 from envmap_jax.render import camera as cam
 from envmap_jax.render import geometry as geo
 from envmap_jax.render.dynamic import dynamic_cubemap, face_camera
 from envmap_jax.render.render import Sphere, render, render_to_file
+from envmap_jax.render.shading import prefilter_for_split_sum
 
 
 def _analytic_env(h=32):
@@ -144,3 +148,46 @@ def test_render_to_file_writes_exr_and_png(tmp_path):
         with pytest.raises(Exception) as e:
             render_to_file(src, target, **bad)
         assert type(e.value).__module__.startswith("envmap_jax") and not target.exists()
+
+
+def _highlight_shape(img, rays: int = 90):
+    """The brightest highlight of ``img`` (H, W, 3): the largest rise of luminance along a
+    ray from its centre, out to where it falls below 2 % of the peak (as a fraction of
+    the peak), and its contours at 50 % and 10 % of the peak as max / min of the rays'
+    radii."""
+    lum = np.asarray(img, np.float64) @ np.array([0.2126, 0.7152, 0.0722])
+    peak = lum.max()
+    ys, xs = np.nonzero(lum > 0.5 * peak)
+    w = lum[ys, xs]
+    cy, cx = (ys * w).sum() / w.sum(), (xs * w).sum() / w.sum()
+    phi = np.linspace(0.0, 2 * np.pi, rays, endpoint=False)
+    r = np.arange(0.0, 0.25 * min(lum.shape), 0.25)
+    prof = map_coordinates(lum, [cy + r[None] * np.sin(phi)[:, None], cx + r[None] * np.cos(phi)[:, None]], order=1) / peak
+    assert (prof < 0.02).any(axis=1).all()  # every ray leaves the highlight
+    rise = max(float(np.diff(p[:int(np.argmax(p < 0.02)) + 1]).max()) for p in prof)
+    shape = {}
+    for level in (0.5, 0.1):
+        rad = np.array([r[int(np.argmax(p < level))] for p in prof])
+        shape[level] = float(rad.max() / rad.min())
+    return rise, shape
+
+
+@pytest.mark.slow
+def test_demo_glossy_sphere_shows_a_round_smooth_highlight():
+    """The demo's ``ggx:0.3`` sphere (its procedural sky with a 1e5 sun, 256^2, 4 spp): the
+    sun's highlight falls off monotonically along every ray from its centre and its
+    contours are round. The check bites: the map prefiltered whole with the same samples
+    for every texel (prefilter_for_split_sum, the old path) shows the sun as a star of
+    sample copies, which rise again along the rays and make the contours ragged."""
+    sky = to_cube(procedural_sky(128, "latlong"), 64)  # as envmap_jax.demo.run_demo
+    rise, shape = _highlight_shape(render(sky, "sphere", "ggx:0.3", None, 256, 256, 4))
+    print("lights + residual: rise", rise, "contours max/min", shape)
+    # measured: rise 0.15 % of the peak; contours 1.07 and 1.10 (the importance-sampled
+    # reference, 1024 samples: 1.10 and 1.20 with its sampling noise)
+    assert rise < 0.005
+    assert shape[0.5] < 1.15 and shape[0.1] < 1.15
+    star_rise, star_shape = _highlight_shape(
+        render(sky, "sphere", "ggx:0.3", None, 256, 256, 4, prefiltered=prefilter_for_split_sum(sky)))
+    print("coherent prefilter: rise", star_rise, "contours max/min", star_shape)
+    # measured: rise 1.7 %; contours 1.27 and 1.42
+    assert star_rise > 0.01 and star_shape[0.1] > 1.25
