@@ -4,7 +4,10 @@ import numpy as np
 import pytest
 
 from envmap_jax.errors import SphereNotFoundError
-from envmap_jax.inverse.detect import detect_sphere
+from envmap_jax.inverse.detect import Ellipse, detect_sphere, fit_ellipse
+from envmap_jax.inverse.model import ProbeView, sphere_centre, sphere_outline
+from envmap_jax.inverse.pipeline import fit_probe
+from envmap_jax.inverse.photo import photo_from_array
 
 
 def _disc(h, w, discs, bg=0.1, seed=0, ss=4):
@@ -173,6 +176,29 @@ def test_mitsuba_perspective_ball_off_axis_outline_is_an_ellipse():
     assert np.abs(res).max() > 0.9  # the truth is no circle: the test can tell
     # the ellipse's axes follow the truth's (a along the direction away from the image centre)
     assert det.ellipse.a - det.ellipse.b > 0.8  # truth: 31.95 - 29.97 = 1.98 px
+
+
+
+def test_mitsuba_off_axis_outline_under_the_camera_is_within_a_pixel():
+    """With the camera known (the pinhole's fov, the principal point at the image centre),
+    the perspective model places the ball by the tangent cone through the detected rim
+    (``sphere_centre``): the outline it implies, projected by the same pinhole, lies within
+    a pixel of the true one everywhere (the free ellipse, fitted without the camera:
+    1.01 px). ``fit_probe`` reports that outline as ``outline_under_camera``."""
+    img, truth = _mitsuba_off_axis()
+    det = detect_sphere(img, linear=True)
+    view = ProbeView(192, 192, det.circle, 60.0, det.rim)
+    cone = fit_ellipse(sphere_outline(np.asarray(sphere_centre(view)), 60.0, 192, 192, 720))
+    d = cone.radial_distance(truth)
+    free = det.ellipse.radial_distance(truth)
+    print("under the camera: max", np.abs(d).max(), "mean", d.mean(), "; free ellipse: max", np.abs(free).max())
+    assert np.abs(d).max() < 1.0  # measured 0.49 px
+    assert np.abs(d).max() < np.abs(free).max()
+    # the pipeline reports the same outline (its working photo is the photo itself here)
+    fit = fit_probe(photo_from_array(img.astype(np.float32), hdr=True), size=8, fov=60.0, ball="chrome",
+                    prior_weight=1e-3, uncertainty=False)
+    rep = fit.report.to_dict()["sphere"]["outline_under_camera"]
+    assert np.abs(Ellipse(**rep).radial_distance(truth)).max() < 1.0
 
 
 def test_panorama_is_not_a_ball():

@@ -63,6 +63,7 @@ from .model import SphereCircle as SphereCircle
 from .model import parse_ball as parse_ball
 from .model import sample_geometry as sample_geometry
 from .model import sphere_from_rim as sphere_from_rim
+from .model import sphere_outline as sphere_outline
 from .multiview import MultiViewFit as MultiViewFit
 from .multiview import fit_views as fit_views
 from .operator import ProbeOperator as ProbeOperator
@@ -122,5 +123,5 @@ __all__ = [
     "fit_views", "glossy_face_size", "glossy_samples", "linearize", "load_photo", "make_problem", "merge_brackets",
     "parse_ball", "photo_from_array", "posterior_std", "probe_data", "probe_operator", "refine_rotation",
     "render_parametric", "render_probe", "render_samples", "robust_residual", "rotation_angle_deg",
-    "sample_geometry", "select_parametric", "sphere_from_rim",
+    "sample_geometry", "select_parametric", "sphere_from_rim", "sphere_outline",
 ]

@@ -37,8 +37,8 @@ from ..errors import MaterialError, PhotoError
 from ..maps.cubemap import CubeMap
 from .config import DEFAULTS, FitConfig
 from .data import ProbeData, probe_data
-from .detect import detect_sphere
-from .model import Ball, ProbeView, SphereCircle, parse_ball
+from .detect import Ellipse, detect_sphere, fit_ellipse
+from .model import Ball, ProbeView, SphereCircle, parse_ball, sphere_centre, sphere_outline
 from .multiview import fit_views
 from .noise_level import bright_rows, estimate_noise_level
 from .operator import apply_operator, probe_operator
@@ -158,6 +158,14 @@ def locate(photo: Photo, sphere, fov, orthographic, rotation, max_radius: int, *
     rim = None if detection is None else np.asarray(detection.rim, np.float64) * sc
     view = ProbeView(int(work.width), int(work.height), wcircle, None if orthographic else float(fov), rim,
                      None if rotation is None else np.asarray(rotation, np.float64))
+    if detection is not None and not orthographic:
+        # The perspective model places the ball by the tangent cone through the detected rim
+        # (model.sphere_centre): its outline is the ellipse the camera allows (the major axis
+        # toward the principal point, the eccentricity set by the angle off axis), reported
+        # beside the free ellipse the detector fits without the camera.
+        pts = sphere_outline(np.asarray(sphere_centre(view)), float(fov), view.width, view.height, 360) * factor
+        el = fit_ellipse(pts)
+        sph["outline_under_camera"] = None if el is None else dict(zip(Ellipse._fields, (float(v) for v in el)))
     why = photo.camera_reason
     camera = (f"orthographic ({why})" if why and fov is None else "orthographic") if orthographic \
         else f"perspective fov {float(fov):.4g} deg ({fov_source})"

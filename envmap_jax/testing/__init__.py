@@ -19,7 +19,7 @@ from .photos import mitsuba_envmap_image as mitsuba_envmap_image
 from .photos import mitsuba_probe_photo as mitsuba_probe_photo
 from .photos import off_axis_centre as off_axis_centre
 from .photos import outline_circle as outline_circle
-from .photos import sphere_outline as sphere_outline
+from ..inverse.model import sphere_outline as sphere_outline
 from .photos import mitsuba_variant as mitsuba_variant
 from .photos import probe_camera_distance as probe_camera_distance
 from .photos import probe_circle as probe_circle

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..inverse import Photo, ProbeView, SphereCircle, parse_ball, photo_from_array, sample_geometry
+from ..inverse.model import sphere_outline
 from ..inverse.photo import local_max_noise
 from ..io import linear_to_srgb
 from ..maps.convert import latlong_for_mitsuba
@@ -88,23 +89,6 @@ def mitsuba_envmap_image(image: np.ndarray) -> np.ndarray:
     """The (2H + 1, W) image Mitsuba's envmap needs to match our lookup (see
     :func:`envmap_jax.maps.convert.latlong_for_mitsuba`)."""
     return latlong_for_mitsuba(image)
-
-
-def sphere_outline(centre, fov_deg: float, width: int, height: int, n: int = 256) -> np.ndarray:
-    """(n, 2) pixel positions (origin top-left) of the exact outline of a unit sphere at the
-    camera-frame ``centre`` seen by a pinhole camera at the origin looking along -Z (+Y up,
-    vertical field of view ``fov_deg``, principal point at the image centre): the rays of
-    the tangent cone, axis ``c / |c|`` and half-angle ``asin(1 / |c|)``, projected."""
-    c = np.asarray(centre, np.float64)
-    d = c / np.linalg.norm(c)
-    alpha = math.asin(1.0 / np.linalg.norm(c))
-    e1 = np.cross(d, [0.0, 1.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(d, e1)
-    phi = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)[:, None]
-    rays = math.cos(alpha) * d + math.sin(alpha) * (np.cos(phi) * e1 + np.sin(phi) * e2)
-    f = 0.5 * height / math.tan(math.radians(0.5 * fov_deg))
-    return np.stack([0.5 * width + f * rays[:, 0] / -rays[:, 2], 0.5 * height - f * rays[:, 1] / -rays[:, 2]], -1)
 
 
 def outline_circle(points) -> tuple[float, float, float]:
