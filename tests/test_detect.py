@@ -178,7 +178,6 @@ def test_mitsuba_perspective_ball_off_axis_outline_is_an_ellipse():
     assert det.ellipse.a - det.ellipse.b > 0.8  # truth: 31.95 - 29.97 = 1.98 px
 
 
-
 def test_mitsuba_off_axis_outline_under_the_camera_is_within_a_pixel():
     """With the camera known (the pinhole's fov, the principal point at the image centre),
     the perspective model places the ball by the tangent cone through the detected rim
@@ -192,7 +191,7 @@ def test_mitsuba_off_axis_outline_under_the_camera_is_within_a_pixel():
     d = cone.radial_distance(truth)
     free = det.ellipse.radial_distance(truth)
     print("under the camera: max", np.abs(d).max(), "mean", d.mean(), "; free ellipse: max", np.abs(free).max())
-    assert np.abs(d).max() < 1.0  # measured 0.49 px
+    assert np.abs(d).max() < 1.0  # measured 0.54 px
     assert np.abs(d).max() < np.abs(free).max()
     # the pipeline reports the same outline (its working photo is the photo itself here)
     fit = fit_probe(photo_from_array(img.astype(np.float32), hdr=True), size=8, fov=60.0, ball="chrome",

@@ -244,7 +244,6 @@ def sphere_centre(view: ProbeView) -> Float[Array, "3"]:
     return axis / jnp.sin(alpha)
 
 
-
 def sphere_outline(centre, fov_deg: float, width: int, height: int, n: int = 256) -> np.ndarray:
     """(n, 2) pixel positions (origin top-left) of the exact outline of a unit sphere at the
     camera-frame ``centre`` seen by a pinhole camera at the origin looking along -Z (+Y up,
