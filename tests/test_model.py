@@ -219,7 +219,10 @@ def test_traced_positivity_switch_gives_the_static_solves():
         x2, s2 = _solve_jit(start, a_traced, traced)
         x1, x2 = np.asarray(x1), np.asarray(x2)
         assert int(s1.steps) == int(s2.steps) >= 1
-        np.testing.assert_allclose(float(s2.chi2), float(s1.chi2), rtol=1e-5)
+        # The two programs round differently, so the linear stage's CG decrease test may
+        # end an iteration apart, each worth under 2 cg_decrease_atol of chi^2 per step.
+        np.testing.assert_allclose(float(s2.chi2), float(s1.chi2), rtol=1e-5,
+                                   atol=2.0 * base.cg_decrease_atol * int(s1.steps))
         np.testing.assert_allclose(x2, x1, rtol=1e-4, atol=1e-5 * float(np.max(np.abs(x1))))
         if positivity:
             assert float(x2.min()) >= 0.0  # softplus, which float32 may round to 0 far below tau

@@ -78,8 +78,7 @@ from .registration import resample_to_circle
 from .report import FaceChoice, PriorWeightChoice
 from .resolution import texel_window
 from .samples import ProbeSamples, ball_samples
-from .solve import fit_map, solver_spec
-from .solvers import least_squares_solver
+from .solve import fit_map, map_solver
 
 #: The canonical radii: ``round(16 * 2^(k/4))`` pixels, k = 0, 1, ...
 _LADDER_BASE = 16
@@ -214,7 +213,7 @@ def _stage(x_start, args: SolveArgs, cfg: SolveConfig):
     the map reached, its Gauss-Newton steps and whether the solve succeeded."""
     fn = lambda z, a: residuals(z, a, cfg)  # noqa: E731
     z0 = z_from_x(x_start, args, cfg)
-    sol = optx.least_squares(fn, least_squares_solver(solver_spec(cfg)), z0, args, max_steps=cfg.max_steps, throw=False)
+    sol = optx.least_squares(fn, map_solver(cfg, args), z0, args, max_steps=cfg.max_steps, throw=False)
     return map_from_z(sol.value, args, cfg), sol.stats["num_steps"], sol.result == optx.RESULTS.successful
 
 

@@ -90,6 +90,9 @@ class SolveConfig(NamedTuple):
     max_steps: int = 10
     cg_steps: int = 100
     cg_rtol: float = 1e-3
+    # The linear stage's CG ends where an iteration lowers the loss (chi^2 / 2) by less
+    # than this (solve.map_solver).
+    cg_decrease_atol: float = 0.1
     linear: str = "relcg"
     # Termination (optimistix's Cauchy test on the accepted step, RMS norm): residuals
     # are in units of the noise and z is dimensionless (~1), so atol = 5e-2 means "the

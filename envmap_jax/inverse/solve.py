@@ -8,7 +8,8 @@ transpose by ``jax.linear_transpose``), the whole solve under one ``jax.jit``.
 Two stages: without the positivity constraint (the robust, censored problem is piecewise
 linear and Gauss-Newton converges in a few steps; the prior weight is searched here),
 then, only when the result has negative texels, from it with the softplus positivity.
-The prior weight (:mod:`.prior_weight`): given, or by the discrepancy principle, GCV or
+In the linear stage each step's CG also ends where an iteration lowers the loss by less
+than ``cg_decrease_atol`` (:func:`map_solver`). The prior weight (:mod:`.prior_weight`): given, or by the discrepancy principle, GCV or
 the misfit rule.
 """
 
@@ -53,7 +54,25 @@ def _seen_texels(prob: Problem) -> int:
 def solver_spec(cfg: SolveConfig) -> SolverSpec:
     """The optimistix solver of a map solve (:func:`~.solvers.least_squares_solver`)."""
     return SolverSpec(method=cfg.solver, linear=cfg.linear, rtol=cfg.rtol, atol=cfg.atol, cg_rtol=cfg.cg_rtol,
-                      cg_steps=cfg.cg_steps, progress=cfg.progress)
+                      cg_steps=cfg.cg_steps, cg_decrease_atol=cfg.cg_decrease_atol, progress=cfg.progress)
+
+def map_solver(cfg: SolveConfig, args: SolveArgs):
+    """The optimistix solver of one map solve (inside its program): :func:`solver_spec`'s,
+    with the CG's decrease test on in the linear stage and off in the positivity stage.
+
+    In the linear stage (no positivity) an iteration that lowers the Gauss-Newton model
+    of the loss (``chi^2 / 2``) by less than ``cfg.cg_decrease_atol`` ends the CG: the
+    rest of the step lies in the directions the data barely determine, and there CG
+    crawls (its relative-residual test, taken on the small gradient of a warm start, ran
+    100 iterations in each later step for a few hundredths of one chi^2 unit). The
+    positivity stage keeps its whole CG budget: a truncated step there is short, and the
+    RMS step test would then end the solve before the clamped texels have moved."""
+    if cfg.traced:
+        atol = jnp.where(args.positive, 0.0, cfg.cg_decrease_atol)
+    else:
+        atol = 0.0 if cfg.positivity else cfg.cg_decrease_atol
+    return least_squares_solver(solver_spec(cfg), cg_decrease_atol=jnp.asarray(atol, jnp.float32))
+
 
 class SolveStats(NamedTuple):
     """Outcome of one solve at a fixed prior weight."""
@@ -88,7 +107,7 @@ def _solve_jit(x0, args: SolveArgs, cfg: SolveConfig):
     variable change both ways inside, so a face costs one program)."""
     fn = lambda z, a: residuals(z, a, cfg)  # noqa: E731
     z0 = z_from_x(x0, args, cfg)
-    sol = optx.least_squares(fn, least_squares_solver(solver_spec(cfg)), z0, args, max_steps=cfg.max_steps, throw=False)
+    sol = optx.least_squares(fn, map_solver(cfg, args), z0, args, max_steps=cfg.max_steps, throw=False)
     ok = sol.result == optx.RESULTS.successful
     return map_from_z(sol.value, args, cfg), _stats(sol.value, args, cfg, sol.stats["num_steps"], ok)
 
@@ -140,6 +159,7 @@ def fit_map(
     max_steps: int = 10,
     cg_steps: int = 100,
     cg_rtol: float = 1e-3,
+    cg_decrease_atol: float = 0.1,
     linear: str = "relcg",
     x0: CubeMap | None = None,
     lam_range: tuple[float, float] = DEFAULTS.prior_range,
@@ -192,7 +212,7 @@ def fit_map(
     size = prob.size
     cfg = SolveConfig(
         solver=solver, loss=loss, delta=float(delta), prior=prior, positivity=bool(positivity),
-        max_steps=int(max_steps), cg_steps=int(cg_steps), cg_rtol=float(cg_rtol), linear=linear, progress=bool(progress),
+        max_steps=int(max_steps), cg_steps=int(cg_steps), cg_rtol=float(cg_rtol), cg_decrease_atol=float(cg_decrease_atol), linear=linear, progress=bool(progress),
     )
     x_init = jnp.full((6, size, size, 3), 1.0, jnp.float32) * prob.map_scale if x0 is None else jnp.asarray(x0.faces, jnp.float32)
     history = []

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 from jax.flatten_util import ravel_pytree
+from jaxtyping import Array, Float
 
 class RelativeCG(lx.AbstractLinearSolver):
     """CG for positive semi-definite operators, stopping at ``|r| <= rtol |b|`` (2-norms).
@@ -32,10 +33,19 @@ class RelativeCG(lx.AbstractLinearSolver):
     inside LM"). Here a non-positive curvature ``p^T A p <= 0`` simply ends the
     iteration with the iterate reached, and reaching ``max_steps`` is not a failure:
     the step is an inexact Newton step whose quality LM's trust region judges.
+
+    ``decrease_atol`` (a number or a traced scalar; 0 turns it off): the iteration also
+    ends once one iteration lowers the quadratic ``q(x) = x^T A x / 2 - b^T x`` by less
+    than it (CG's ``k``-th iteration lowers ``q`` by ``alpha_k r_k^T r_k / 2``). Inside
+    Gauss-Newton, ``q`` is the model's change of the loss ``|r|^2 / 2``, so for whitened
+    residuals this is a tolerance in units of ``chi^2 / 2``, where ``rtol`` alone is
+    relative to the step's gradient and, on the small gradient of a warm start, asks
+    for digits the data do not determine.
     """
 
     rtol: float
     max_steps: int
+    decrease_atol: float | Array = 0.0
 
     def init(self, operator, options):
         del options
@@ -52,8 +62,8 @@ class RelativeCG(lx.AbstractLinearSolver):
         stop = jnp.square(self.rtol) * bb
 
         def cond(c):
-            _, _, _, rr, k, broke = c
-            return (k < self.max_steps) & (rr > stop) & (~broke)
+            _, _, _, rr, k, done = c
+            return (k < self.max_steps) & (rr > stop) & (~done)
 
         def body(c):
             x, r, p, rr, k, _ = c
@@ -66,7 +76,9 @@ class RelativeCG(lx.AbstractLinearSolver):
             rr_new = jnp.dot(r, r)
             beta = jnp.where(rr > 0, rr_new / jnp.where(rr > 0, rr, 1.0), 0.0)
             p = r + beta * p
-            return x, r, p, rr_new, k + 1, ~ok
+            # This iteration lowered the quadratic 1/2 x^T A x - b^T x by alpha rr / 2.
+            small = 0.5 * alpha * rr < self.decrease_atol
+            return x, r, p, rr_new, k + 1, (~ok) | small
 
         init = (jnp.zeros_like(b), b, b, bb, jnp.array(0), jnp.array(False))
         x, _, _, _, k, _ = jax.lax.while_loop(cond, body, init)
@@ -199,13 +211,15 @@ class SolverSpec(NamedTuple):
     atol: float = 5e-2
     cg_rtol: float = 1e-3
     cg_steps: int = 100
+    cg_decrease_atol: float = 0.0
     trust_region: Literal["classical", "eager"] = "classical"
     progress: bool = False
 
 
-def _linear_solver(spec: SolverSpec) -> lx.AbstractLinearSolver:
+def _linear_solver(spec: SolverSpec, decrease_atol) -> lx.AbstractLinearSolver:
     if spec.linear == "relcg":
-        return lx.Normal(RelativeCG(rtol=spec.cg_rtol, max_steps=spec.cg_steps))
+        atol = spec.cg_decrease_atol if decrease_atol is None else decrease_atol
+        return lx.Normal(RelativeCG(rtol=spec.cg_rtol, max_steps=spec.cg_steps, decrease_atol=atol))
     if spec.linear == "cg":
         # lineax's own CG, truncated (no tolerance test, which it could not meet).
         return lx.Normal(lx.CG(rtol=0.0, atol=0.0, max_steps=spec.cg_steps))
@@ -218,11 +232,12 @@ def _linear_solver(spec: SolverSpec) -> lx.AbstractLinearSolver:
     raise ValueError(f"unknown linear solver {spec.linear!r}; use one of {LinearKind.__args__}")
 
 
-def least_squares_solver(spec: SolverSpec) -> GaussNewtonFamily:
+def least_squares_solver(spec: SolverSpec, *, cg_decrease_atol: Float[Array, ""] | None = None) -> GaussNewtonFamily:
     """The one factory of every optimistix least-squares solver in the inverse stage (the
-    map solve, the parametric fit and the view alignment). Raises ``ValueError`` for an
-    unknown method, linear solver or trust region."""
-    linear = _linear_solver(spec)
+    map solve, the parametric fit and the view alignment). ``cg_decrease_atol``: a traced
+    value replacing ``spec.cg_decrease_atol`` (the map solve sets it per stage inside one
+    program). Raises ``ValueError`` for an unknown method, linear solver or trust region."""
+    linear = _linear_solver(spec, cg_decrease_atol)
     verbose = progress_printer if spec.progress else _quiet
     if spec.method == "gn":
         descent, search = optx.NewtonDescent(linear_solver=linear), optx.LearningRate(1.0)
