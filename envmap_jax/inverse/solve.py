@@ -9,8 +9,8 @@ Two stages: without the positivity constraint (the robust, censored problem is p
 linear and Gauss-Newton converges in a few steps; the prior weight is searched here),
 then, only when the result has negative texels, from it with the softplus positivity.
 In the linear stage each step's CG also ends where an iteration lowers the loss by less
-than ``cg_decrease_atol`` (:func:`map_solver`). The prior weight (:mod:`.prior_weight`): given, or by the discrepancy principle, GCV or
-the misfit rule.
+than ``cg_decrease_atol`` (:func:`map_solver`). The prior weight (:mod:`.prior_weight`):
+given, or by the discrepancy principle, GCV or the misfit rule.
 """
 
 from __future__ import annotations
@@ -55,6 +55,7 @@ def solver_spec(cfg: SolveConfig) -> SolverSpec:
     """The optimistix solver of a map solve (:func:`~.solvers.least_squares_solver`)."""
     return SolverSpec(method=cfg.solver, linear=cfg.linear, rtol=cfg.rtol, atol=cfg.atol, cg_rtol=cfg.cg_rtol,
                       cg_steps=cfg.cg_steps, cg_decrease_atol=cfg.cg_decrease_atol, progress=cfg.progress)
+
 
 def map_solver(cfg: SolveConfig, args: SolveArgs):
     """The optimistix solver of one map solve (inside its program): :func:`solver_spec`'s,
@@ -159,7 +160,7 @@ def fit_map(
     max_steps: int = 10,
     cg_steps: int = 100,
     cg_rtol: float = 1e-3,
-    cg_decrease_atol: float = 0.1,
+    cg_decrease_atol: float = SolveConfig._field_defaults["cg_decrease_atol"],
     linear: str = "relcg",
     x0: CubeMap | None = None,
     lam_range: tuple[float, float] = DEFAULTS.prior_range,
@@ -188,7 +189,9 @@ def fit_map(
     (:func:`~.prior_weight.misfit_prior_weight`). The rule used is
     in ``MapFit.rule``, the curve it was read from in ``MapFit.gcv``. ``solver``: ``"gn"`` (Gauss-Newton) or
     ``"lm"`` (Levenberg-Marquardt), both matrix-free (``linear="relcg"``:
-    :class:`RelativeCG`, ``"cg"``: lineax's CG, ``"qr"``: dense QR). Raises
+    :class:`RelativeCG`, ``"cg"``: lineax's CG, ``"qr"``: dense QR); ``cg_steps``,
+    ``cg_rtol`` and ``cg_decrease_atol`` (in units of the loss ``chi^2 / 2``; 0: off) its
+    stopping tests (:func:`map_solver`). Raises
     :class:`ConvergenceError`, stating the residual reached, when a solve produces
     non-finite values or ends far from the data, unless ``raise_on_failure`` is False.
     ``floor_misfit``: ``chi^2 / N`` of a least-smoothed fit of the same data, when one was
@@ -212,7 +215,8 @@ def fit_map(
     size = prob.size
     cfg = SolveConfig(
         solver=solver, loss=loss, delta=float(delta), prior=prior, positivity=bool(positivity),
-        max_steps=int(max_steps), cg_steps=int(cg_steps), cg_rtol=float(cg_rtol), cg_decrease_atol=float(cg_decrease_atol), linear=linear, progress=bool(progress),
+        max_steps=int(max_steps), cg_steps=int(cg_steps), cg_rtol=float(cg_rtol),
+        cg_decrease_atol=float(cg_decrease_atol), linear=linear, progress=bool(progress),
     )
     x_init = jnp.full((6, size, size, 3), 1.0, jnp.float32) * prob.map_scale if x0 is None else jnp.asarray(x0.faces, jnp.float32)
     history = []

@@ -203,7 +203,9 @@ class SolverSpec(NamedTuple):
     normal equations) or ``"small_dense"`` (:class:`SmallDenseLeastSquares`).
     ``trust_region``: for ``"lm"``, optimistix's ``"classical"`` update or
     :class:`EagerTrustRegion` (``"eager"``). ``rtol``/``atol``: optimistix's Cauchy
-    termination on the accepted step (RMS norm). ``progress``: print each step."""
+    termination on the accepted step (RMS norm). ``cg_rtol``, ``cg_steps`` and
+    ``cg_decrease_atol``: :class:`RelativeCG`'s stopping tests. ``progress``: print each
+    step."""
 
     method: Literal["gn", "lm", "gn_armijo"] = "gn"
     linear: LinearKind = "relcg"
