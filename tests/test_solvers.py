@@ -7,9 +7,7 @@ import lineax as lx
 import numpy as np
 import pytest
 
-from envmap_jax.inverse import ProbeView, SphereCircle, ball_samples, parse_ball, render_samples
-from envmap_jax.inverse import fit_map
-from envmap_jax.inverse.data import ProbeData
+from envmap_jax.inverse import ProbeData, ProbeView, SphereCircle, ball_samples, fit_map, parse_ball, render_samples
 from envmap_jax.inverse.solvers import RelativeCG
 from envmap_jax.maps.cubemap import CubeMap
 
@@ -62,21 +60,23 @@ def test_relative_cg_solves_a_well_conditioned_system_to_its_tolerance():
 
 @pytest.mark.parametrize("tol", [1e-2, 1e-4])
 def test_relative_cg_decrease_test_stops_where_float64_cg_gains_less_than_it(tol):
+    # b = A x_true, as in a fit: the data pin the well-conditioned modes, and the modes
+    # of small eigenvalue carry little of b, and little gain.
     a = _chain()
-    b = np.sin(np.linspace(0.0, 7.0, a.shape[0])) + 0.3
+    b = a @ np.random.default_rng(1).standard_normal(a.shape[0])
     xs, dec = _cg64(a, b, 300)
     # The float64 reference stops after the first iteration whose decrease is below tol.
     k_ref = next(i + 1 for i, d in enumerate(dec) if d < tol)
     x, k = _solve(a, b, tol, rtol=1e-12, max_steps=300)
     _, k_full = _solve(a, b, 0.0, rtol=1e-12, max_steps=300)
-    assert k_ref < k_full  # the test ends the iteration early on this system
+    assert 4 * k_ref < k_full  # the test ends the iteration early on this system
     assert abs(k - k_ref) <= 1  # float32 rounding may move the crossing by one iteration
     ref = xs[k - 1]
-    assert np.linalg.norm(x - ref) <= 1e-3 * np.linalg.norm(ref)
+    assert np.linalg.norm(x - ref) <= 1e-4 * np.linalg.norm(ref)
     # What the stop leaves: the gain still available, against the whole gain.
     q = lambda v: 0.5 * v @ a @ v - b @ v  # noqa: E731
     q_min = q(np.linalg.solve(a, b))
-    assert q(x) - q_min <= 0.05 * abs(q_min)
+    assert q(x) - q_min <= 1e-3 * abs(q_min)
 
 
 def _sky_problem() -> ProbeData:
