@@ -79,7 +79,7 @@ def test_relative_cg_decrease_test_stops_where_float64_cg_gains_less_than_it(tol
     assert q(x) - q_min <= 1e-3 * abs(q_min)
 
 
-def _sky_problem() -> ProbeData:
+def _random_map_problem() -> ProbeData:
     """A 96^2 orthographic chrome-ball photo of a face-16 map of random texels in [1, 2]
     (the model the solve fits), with Gaussian noise of 1e-2 of the median (seed 0)."""
     rng = np.random.default_rng(0)
@@ -94,7 +94,7 @@ def _sky_problem() -> ProbeData:
 
 @pytest.mark.parametrize("lam", [1e-4, 1e-1])
 def test_map_solve_linear_stage_with_the_decrease_test_reaches_the_full_budget_loss(lam):
-    data = _sky_problem()
+    data = _random_map_problem()
     kw = dict(size=16, prior_weight=lam, loss="l2", prior="smooth", positivity=False)
     full = fit_map(data, cg_decrease_atol=0.0, **kw)
     fast = fit_map(data, **kw)  # the default decrease test

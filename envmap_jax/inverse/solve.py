@@ -54,7 +54,7 @@ def _seen_texels(prob: Problem) -> int:
 def solver_spec(cfg: SolveConfig) -> SolverSpec:
     """The optimistix solver of a map solve (:func:`~.solvers.least_squares_solver`)."""
     return SolverSpec(method=cfg.solver, linear=cfg.linear, rtol=cfg.rtol, atol=cfg.atol, cg_rtol=cfg.cg_rtol,
-                      cg_steps=cfg.cg_steps, cg_decrease_atol=cfg.cg_decrease_atol, progress=cfg.progress)
+                      cg_steps=cfg.cg_steps, progress=cfg.progress)
 
 
 def map_solver(cfg: SolveConfig, args: SolveArgs):

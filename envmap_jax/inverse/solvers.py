@@ -203,9 +203,8 @@ class SolverSpec(NamedTuple):
     normal equations) or ``"small_dense"`` (:class:`SmallDenseLeastSquares`).
     ``trust_region``: for ``"lm"``, optimistix's ``"classical"`` update or
     :class:`EagerTrustRegion` (``"eager"``). ``rtol``/``atol``: optimistix's Cauchy
-    termination on the accepted step (RMS norm). ``cg_rtol``, ``cg_steps`` and
-    ``cg_decrease_atol``: :class:`RelativeCG`'s stopping tests. ``progress``: print each
-    step."""
+    termination on the accepted step (RMS norm). ``cg_rtol``, ``cg_steps``:
+    :class:`RelativeCG`'s stopping tests. ``progress``: print each step."""
 
     method: Literal["gn", "lm", "gn_armijo"] = "gn"
     linear: LinearKind = "relcg"
@@ -213,15 +212,13 @@ class SolverSpec(NamedTuple):
     atol: float = 5e-2
     cg_rtol: float = 1e-3
     cg_steps: int = 100
-    cg_decrease_atol: float = 0.0
     trust_region: Literal["classical", "eager"] = "classical"
     progress: bool = False
 
 
 def _linear_solver(spec: SolverSpec, decrease_atol) -> lx.AbstractLinearSolver:
     if spec.linear == "relcg":
-        atol = spec.cg_decrease_atol if decrease_atol is None else decrease_atol
-        return lx.Normal(RelativeCG(rtol=spec.cg_rtol, max_steps=spec.cg_steps, decrease_atol=atol))
+        return lx.Normal(RelativeCG(rtol=spec.cg_rtol, max_steps=spec.cg_steps, decrease_atol=decrease_atol))
     if spec.linear == "cg":
         # lineax's own CG, truncated (no tolerance test, which it could not meet).
         return lx.Normal(lx.CG(rtol=0.0, atol=0.0, max_steps=spec.cg_steps))
@@ -234,11 +231,11 @@ def _linear_solver(spec: SolverSpec, decrease_atol) -> lx.AbstractLinearSolver:
     raise ValueError(f"unknown linear solver {spec.linear!r}; use one of {LinearKind.__args__}")
 
 
-def least_squares_solver(spec: SolverSpec, *, cg_decrease_atol: Float[Array, ""] | None = None) -> GaussNewtonFamily:
+def least_squares_solver(spec: SolverSpec, *, cg_decrease_atol: float | Float[Array, ""] = 0.0) -> GaussNewtonFamily:
     """The one factory of every optimistix least-squares solver in the inverse stage (the
-    map solve, the parametric fit and the view alignment). ``cg_decrease_atol``: a traced
-    value replacing ``spec.cg_decrease_atol`` (the map solve sets it per stage inside one
-    program). Raises ``ValueError`` for an unknown method, linear solver or trust region."""
+    map solve, the parametric fit and the view alignment). ``cg_decrease_atol``:
+    :class:`RelativeCG`'s decrease test (0: off), a number or a traced value (the map
+    solve sets it per stage inside one program, so it is not part of the static spec). Raises ``ValueError`` for an unknown method, linear solver or trust region."""
     linear = _linear_solver(spec, cg_decrease_atol)
     verbose = progress_printer if spec.progress else _quiet
     if spec.method == "gn":
