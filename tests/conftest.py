@@ -16,6 +16,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 # runs (keyed by the program, jax version and flags; .jax_cache/ is ignored by git).
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".jax_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+# The command line's own caches (XLA's in the user's folder, and the traced solves of
+# envmap_jax.inverse.programs) stay off in the tests: XLA's above serves them, and the
+# traced-program cache has its own tests (test_programs.py) on temporary folders.
+os.environ.setdefault("ENVMAP_JAX_COMPILE_CACHE", "0")
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 

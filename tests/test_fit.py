@@ -354,27 +354,37 @@ def test_fit_config_is_typed_and_shared_by_every_layer():
 
 
 def test_fit_compile_cache_in_the_user_cache_folder(tmp_path, monkeypatch):
-    """``envmap-jax fit`` keeps compiled programs in $XDG_CACHE_HOME/envmap_jax/xla, leaves a
-    cache folder the user set alone, and ENVMAP_JAX_COMPILE_CACHE=0 switches it off."""
+    """``envmap-jax fit`` keeps compiled programs in $XDG_CACHE_HOME/envmap_jax/xla and the
+    traced solves in .../envmap_jax/programs, leaves an XLA cache folder the user set alone,
+    and ENVMAP_JAX_COMPILE_CACHE=0 switches both off."""
     import jax
 
     from envmap_jax.cli._fit import enable_compile_cache
+    from envmap_jax.inverse.programs import program_cache, use_program_cache
 
     saved = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+    saved_programs = use_program_cache(None)
     try:
         monkeypatch.setenv("ENVMAP_JAX_COMPILE_CACHE", "0")
-        assert enable_compile_cache() is None
+        monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "off"))
+        assert enable_compile_cache() is None and program_cache() is None
+        assert not (tmp_path / "off").exists()
         monkeypatch.setenv("ENVMAP_JAX_COMPILE_CACHE", "1")
         monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "mine"))
+        monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg0"))
         assert enable_compile_cache() == str(tmp_path / "mine")
+        assert program_cache() == str(tmp_path / "xdg0" / "envmap_jax" / "programs")
         monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
         monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
         path = enable_compile_cache()
         assert path == str(tmp_path / "xdg" / "envmap_jax" / "xla") and (tmp_path / "xdg" / "envmap_jax" / "xla").is_dir()
         assert jax.config.jax_compilation_cache_dir == path
+        assert program_cache() == str(tmp_path / "xdg" / "envmap_jax" / "programs")
+        assert (tmp_path / "xdg" / "envmap_jax" / "programs").is_dir()
     finally:
         jax.config.update("jax_compilation_cache_dir", saved[0])
         jax.config.update("jax_persistent_cache_min_compile_time_secs", saved[1])
+        use_program_cache(saved_programs)
 
 
 def test_face_search_starts_at_the_two_finest_levels_and_steps_down_while_the_finer_does_not_pay():

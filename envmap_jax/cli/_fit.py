@@ -9,6 +9,7 @@ import os
 
 from ..errors import PhotoError
 from ..inverse import FitConfig, fit_probe
+from ..inverse.programs import use_program_cache
 from ..io import write_envmap, write_image
 from ..maps.convert import rotate_env
 from ..maps.sphere import rotation_matrix
@@ -64,17 +65,23 @@ def _read_rotations(path: str, n: int) -> list:
 def enable_compile_cache() -> str | None:
     """Keep XLA's compiled programs between runs in the user's cache folder,
     ``$XDG_CACHE_HOME/envmap_jax/xla`` (default ``~/.cache/envmap_jax/xla``), so a second
-    ``fit`` of a photo of the same size skips compilation. ``ENVMAP_JAX_COMPILE_CACHE=0``
-    switches it off; a ``JAX_COMPILATION_CACHE_DIR`` already set wins. Returns the folder
-    (None: off, or not creatable)."""
+    ``fit`` of a photo of the same size skips compilation, and the traced solve programs
+    in ``.../envmap_jax/programs`` (:mod:`~envmap_jax.inverse.programs`), so it skips
+    tracing them too. ``ENVMAP_JAX_COMPILE_CACHE=0`` switches both off; a
+    ``JAX_COMPILATION_CACHE_DIR`` already set wins for XLA's (the traced programs then
+    stay in the user's folder). Returns XLA's folder (None: off, or not creatable)."""
     import jax
 
     if os.environ.get("ENVMAP_JAX_COMPILE_CACHE", "1").strip().lower() in ("0", "off", "no", "false"):
         return None
+    root = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "envmap_jax")
+    try:
+        use_program_cache(os.path.join(root, "programs"))
+    except OSError:
+        pass  # not creatable: the solves are traced each run
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return os.environ["JAX_COMPILATION_CACHE_DIR"]
-    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    path = os.path.join(root, "envmap_jax", "xla")
+    path = os.path.join(root, "xla")
     try:
         os.makedirs(path, exist_ok=True)
     except OSError:

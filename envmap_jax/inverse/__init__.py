@@ -6,7 +6,7 @@ Modules, each depending only on those listed before it (and on ``maps``, ``light
 * ``photo`` (load, linearise, censor clipped pixels, merge brackets), ``model`` (the
   ball's outline, material and view; where each pixel looks), ``resolution`` (map sizes
   the data support), ``solvers`` (linear solvers and the optimistix solver factory),
-  ``rotations``;
+  ``rotations``, ``programs`` (traced solves kept between processes);
 * ``detect`` (find the ball), ``lobes`` (GGX lobe samples of a rough ball);
 * ``samples`` (the ball's pixels and their sub-samples), ``operator`` (the sparse photo
   operator and the texel graph), ``data`` (values, noise, censoring);
@@ -45,6 +45,8 @@ from .photo import ClippedLightBound as ClippedLightBound
 from .photo import camera_from_exif as camera_from_exif
 from .photo import clipped_light_bound as clipped_light_bound
 from .photo import merge_exposures as merge_exposures
+from .programs import program_cache as program_cache
+from .programs import use_program_cache as use_program_cache
 from .registration import BracketRegistration as BracketRegistration
 from .registration import locate_brackets as locate_brackets
 from .response import CameraResponse as CameraResponse

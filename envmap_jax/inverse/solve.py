@@ -19,6 +19,7 @@ import functools
 from typing import Any, NamedTuple
 
 import jax
+import jax.export
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
@@ -42,6 +43,7 @@ from .problem import (
     residuals,
     z_from_x,
 )
+from .programs import cached_call
 from .solvers import SolverSpec, least_squares_solver
 
 def _seen_texels(prob: Problem) -> int:
@@ -84,6 +86,10 @@ class SolveStats(NamedTuple):
     num_data: Float[Array, ""]
     loss: Float[Array, ""]
     finite: Bool[Array, ""]
+
+
+# A solve's program returns SolveStats: named so that jax.export can write it (programs).
+jax.export.register_namedtuple_serialization(SolveStats, serialized_name="envmap_jax.inverse.SolveStats")
 
 
 def _loss(z, args, cfg):
@@ -234,7 +240,8 @@ def fit_map(
         # "relative" and "smooth" differ only in the edge weights, and the two stages only
         # in the positivity switch (data, not structure): one compiled program serves all.
         key = c._replace(prior="smooth" if c.prior == "relative" else c.prior, positivity=False, traced=True)
-        x, st = _solve_jit(jnp.asarray(x_start, jnp.float32), args, key)
+        # Through the program cache (when on): a later process skips tracing the solve.
+        x, st = cached_call(_solve_jit, key, jnp.asarray(x_start, jnp.float32), args)
         rec = {
             "prior_weight": float(lam), "chi2": float(st.chi2), "num_data": int(st.num_data), "steps": int(st.steps),
             "converged": bool(st.result_ok), "finite": bool(st.finite), "loss": float(st.loss),
