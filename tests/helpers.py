@@ -6,9 +6,14 @@ check (scripts/bench_lookup.py imports them too).
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 
+from envmap_jax.inverse import ProbeData
+from envmap_jax.inverse.model import ProbeView, SphereCircle, parse_ball
+from envmap_jax.inverse.samples import ball_samples, render_samples
 from envmap_jax.maps import cubemap as _cube
+from envmap_jax.maps.procedural import procedural_sky
 from envmap_jax.testing.photos import sphere_outline
 
 
@@ -198,3 +203,15 @@ def orthographic_probe_photo(sky, width: int, height: int, circle, *, ball="chro
     sigma = noise * float(np.median(img))
     img = img + sigma * np.random.default_rng(seed).standard_normal(img.shape)
     return photo_from_array(img.astype(np.float32), hdr=True, noise=sigma, source=f"orthographic sky {seed}")
+
+
+def noisy_chrome_ball_data(noise: float, seed: int):
+    """A 37^2 orthographic chrome-ball photo of the face-8 procedural sky, rendered by the
+    fit's own model, with Gaussian noise of ``noise`` times the median pixel (its sigma):
+    a :class:`~envmap_jax.inverse.ProbeData` small enough for whole solves in a test."""
+    view = ProbeView(37, 37, SphereCircle(18.5, 18.5, 16.0), None)
+    smp = ball_samples(view, parse_ball("chrome"), spp=2)
+    y = np.asarray(render_samples(procedural_sky(8), smp), np.float64)
+    sig = np.full_like(y, noise * np.median(y))
+    yn = y + sig * np.random.default_rng(seed).standard_normal(y.shape)
+    return ProbeData(smp, jnp.asarray(yn, jnp.float32), jnp.asarray(sig, jnp.float32), jnp.zeros(y.shape, bool))

@@ -11,6 +11,7 @@ from envmap_jax.inverse.problem import SolveConfig, bucket_size, pad_problem, re
 from envmap_jax.inverse.solve import _solve_jit
 from envmap_jax.maps.procedural import procedural_sky
 from envmap_jax.maps.cubemap import CubeMap
+from helpers import noisy_chrome_ball_data
 from envmap_jax.inverse import (
     ProbeView, SphereCircle, apply_operator, ball_samples, choose_cube_size, parse_ball, probe_operator,
     render_samples, sample_geometry, sphere_from_rim,
@@ -200,13 +201,7 @@ def test_traced_positivity_switch_gives_the_static_solves():
     """fit_map compiles one program for both stages (SolveConfig.traced: the positivity
     switch a value in SolveArgs). Each stage equals the solve compiled with the switch
     as a constant: the unconstrained map, and the softplus-positive one started from it."""
-    truth = procedural_sky(8)
-    view = ProbeView(37, 37, SphereCircle(18.5, 18.5, 16.0), None)
-    smp = ball_samples(view, parse_ball("chrome"), spp=2)
-    y = np.asarray(render_samples(truth, smp), np.float64)
-    sig = np.full_like(y, 0.05 * np.median(y))
-    yn = y + sig * np.random.default_rng(5).standard_normal(y.shape)
-    data = F.ProbeData(smp, jnp.asarray(yn, jnp.float32), jnp.asarray(sig, jnp.float32), jnp.zeros(y.shape, bool))
+    data = noisy_chrome_ball_data(0.05, seed=5)
     prob = F.make_problem(data, 8)
     base = SolveConfig(loss="l2", prior="smooth", positivity=False)
     traced = base._replace(traced=True)

@@ -13,9 +13,8 @@ import pytest
 
 from envmap_jax import inverse as F
 from envmap_jax.inverse import programs as G
-from envmap_jax.inverse.model import ProbeView, SphereCircle, parse_ball
-from envmap_jax.inverse.samples import ball_samples, render_samples
-from envmap_jax.maps.procedural import procedural_sky
+
+from helpers import noisy_chrome_ball_data
 
 
 @pytest.fixture
@@ -120,13 +119,7 @@ def test_off_and_under_transformations_it_calls_the_function(tmp_path):
 def test_fit_map_with_kept_programs_gives_the_same_map_bit_for_bit(cache):
     """A whole fit_map (prior weight searched, both stages) with the cache off, then on
     (the solves exported), then in a 'new process' (the solves loaded): one map."""
-    truth = procedural_sky(8)
-    view = ProbeView(37, 37, SphereCircle(18.5, 18.5, 16.0), None)
-    smp = ball_samples(view, parse_ball("chrome"), spp=2)
-    y = np.asarray(render_samples(truth, smp), np.float64)
-    sig = np.full_like(y, 0.03 * np.median(y))
-    yn = y + sig * np.random.default_rng(11).standard_normal(y.shape)
-    data = F.ProbeData(smp, jnp.asarray(yn, jnp.float32), jnp.asarray(sig, jnp.float32), jnp.zeros(y.shape, bool))
+    data = noisy_chrome_ball_data(0.03, seed=11)
     G.use_program_cache(None)
     plain = F.fit_map(data, 8, prior_weight="discrepancy", loss="l2", max_solves=4)
     G.use_program_cache(cache)

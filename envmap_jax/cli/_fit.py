@@ -8,8 +8,7 @@ import math
 import os
 
 from ..errors import PhotoError
-from ..inverse import FitConfig, fit_probe
-from ..inverse.programs import use_program_cache
+from ..inverse import FitConfig, fit_probe, use_program_cache
 from ..io import write_envmap, write_image
 from ..maps.convert import rotate_env
 from ..maps.sphere import rotation_matrix

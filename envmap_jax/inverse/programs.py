@@ -74,7 +74,6 @@ def _fingerprint() -> str:
             h.update(f"{dist}={importlib.metadata.version(dist)}".encode())
         except importlib.metadata.PackageNotFoundError:
             h.update(f"{dist}=?".encode())
-    h.update(f"x64={jax.config.jax_enable_x64} backend={jax.default_backend()}".encode())
     return h.hexdigest()
 
 
@@ -82,7 +81,9 @@ def program_key(fn: Callable, static: Hashable, args: tuple) -> str:
     """The cache key of ``fn(*args, static)`` (module doc): a hex digest."""
     leaves, tree = jax.tree_util.tree_flatten(args)
     avals = tuple(str(jax.typeof(leaf)) for leaf in leaves)
-    text = repr((fn.__module__, fn.__qualname__, repr(static), str(tree), avals, _fingerprint()))
+    # (the flags may change within a process; the source and versions do not)
+    flags = (jax.config.jax_enable_x64, jax.default_backend())
+    text = repr((fn.__module__, fn.__qualname__, repr(static), str(tree), avals, flags, _fingerprint()))
     return hashlib.sha256(text.encode()).hexdigest()
 
 
