@@ -45,6 +45,7 @@ def posterior_std(
         method = "exact" if n <= exact_limit else "hutchinson"
     var = np.zeros((n, 3))
     rng = np.random.default_rng(seed)
+    order = None  # the fill-reducing ordering, shared by channels of one sparsity pattern
     for c, h in enumerate(hs):
         # A tiny ridge keeps H invertible when a whole connected region has no data and
         # no prior (lam = 0); it is far below any data or prior curvature.
@@ -53,17 +54,44 @@ def posterior_std(
             hd = h.toarray() + ridge * np.eye(n)
             var[:, c] = np.diag(np.linalg.inv(hd))
         elif method == "hutchinson":
-            # H is symmetric positive definite: a symmetric ordering and no pivoting halve
-            # the factor's fill-in against the default (COLAMD, partial pivoting).
-            lu = spla.splu((h + ridge * sparse_identity(n)).tocsc(), permc_spec="MMD_AT_PLUS_A",
-                           diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-            v = rng.choice([-1.0, 1.0], size=(n, probes))
-            var[:, c] = np.mean(v * lu.solve(v), axis=1)
+            hr = (h + ridge * sparse_identity(n)).tocsc()
+            hr.sort_indices()
+            # Rademacher probes (as rng.choice([-1, 1]) draws them, at half its cost)
+            v = np.array([-1.0, 1.0])[rng.integers(0, 2, size=(n, probes))]
+            lu, p, order = _spd_lu(hr, order)
+            var[:, c] = np.mean(v * _solve_blocks(lu, p, v), axis=1)
         else:
             raise ValueError(f"unknown method {method!r}; use 'auto', 'exact' or 'hutchinson'")
     std = np.sqrt(np.maximum(var, 0.0)).reshape(6, size, size, 3).astype(np.float32)
     label = method if method == "exact" else f"hutchinson-{probes}"
     return CubeMap(std), label
+
+def _spd_lu(h, order):
+    """Sparse LU of the SPD ``h`` (CSC): ``(lu, p, order)``. H is symmetric positive
+    definite: a symmetric ordering and no pivoting halve the factor's fill-in against the
+    default (COLAMD, partial pivoting). ``order``: a symmetric permutation found before,
+    with the pattern (``indptr``, ``indices``) it was found on; reused where ``h`` has that
+    pattern (``lu`` then factors ``h[p][:, p]``), else SuperLU's minimum degree orders
+    ``h`` anew (``p`` None) and the ``order`` returned is the one it found."""
+    opts = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    if order is not None and np.array_equal(order[1], h.indptr) and np.array_equal(order[2], h.indices):
+        return spla.splu(h[order[0]][:, order[0]].tocsc(), permc_spec="NATURAL", **opts), order[0], order
+    lu = spla.splu(h, permc_spec="MMD_AT_PLUS_A", **opts)
+    return lu, None, (np.argsort(lu.perm_c), h.indptr.copy(), h.indices.copy())
+
+
+def _solve_blocks(lu, p, rhs, block: int = 16):
+    """``h^-1 rhs`` from :func:`_spd_lu`'s factor, the right-hand sides in blocks
+    (SuperLU's solve is fastest on a few columns at a time)."""
+    out = np.empty_like(rhs)
+    for i in range(0, rhs.shape[1], block):
+        b = rhs[:, i:i + block]
+        if p is None:
+            out[:, i:i + block] = lu.solve(np.ascontiguousarray(b))
+        else:
+            out[p, i:i + block] = lu.solve(np.ascontiguousarray(b[p]))
+    return out
+
 
 def box_reduce(faces: np.ndarray, size: int) -> np.ndarray:
     """A (6, S, S, C) map as (6, size, size, C): the mean of each k x k block, k = S / size."""
