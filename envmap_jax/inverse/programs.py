@@ -105,13 +105,15 @@ def _export(path: str, fn: Callable, static: Hashable, tree, leaves) -> Callable
         blob = exported.serialize()
     except Exception:  # a program export refuses (a host callback, an unregistered output type)
         return None
+    tmp = None
     try:
         fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), prefix=".tmp-")
         with os.fdopen(fd, "wb") as f:
             f.write(blob)
         os.replace(tmp, path)
-    except OSError:
-        pass  # an unwritable folder: this process still uses the program
+    except OSError:  # an unwritable folder or a full disk: this process still uses the program
+        if tmp is not None and os.path.exists(tmp):
+            os.unlink(tmp)
     return jax.jit(exported.call)
 
 
