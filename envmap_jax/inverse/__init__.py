@@ -126,4 +126,5 @@ __all__ = [
     "parse_ball", "photo_from_array", "posterior_std", "probe_data", "probe_operator", "refine_rotation",
     "render_parametric", "render_probe", "render_samples", "robust_residual", "rotation_angle_deg",
     "sample_geometry", "select_parametric", "sphere_from_rim", "sphere_outline",
+    "program_cache", "use_program_cache",
 ]
