@@ -4,11 +4,13 @@ and unseen directions (behind the ball) coming out uncertain."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.sparse.linalg as spla
 
 from envmap_jax.maps.cubemap import CubeMap, texel_directions
 from envmap_jax.maps.procedural import procedural_sky
 from envmap_jax import inverse as F
 from envmap_jax.inverse import ProbeView, SphereCircle, ball_samples, parse_ball, render_samples
+from envmap_jax.inverse.problem import linearize_problem, sparse_identity
 from envmap_jax.inverse.uncertainty import posterior_std
 
 
@@ -81,3 +83,21 @@ def test_coarse_std_tracks_the_exact_one_where_the_data_hold_the_map():
     lo, med, hi = np.percentile(ratio, [10, 50, 90])
     print("coarse / exact std on observed texels: 10/50/90 %", lo, med, hi)
     assert 1 / 1.5 < lo and hi < 1.5 and 0.8 < med < 1.25
+
+
+def test_hutchinson_with_the_shared_ordering_equals_a_solve_per_channel():
+    """posterior_std orders the first channel's H and reuses that ordering for the others
+    (same pattern), solving its probes 16 at a time: the estimate equals a plain sparse
+    solve of each channel with the same Rademacher probes."""
+    prob, truth, _, _ = _problem(size=8, fov=60.0)
+    lam, probes = 1e-2, 40
+    hu, _ = posterior_std(prob, truth, lam, loss="l2", method="hutchinson", probes=probes, seed=3)
+    lin = linearize_problem(prob, np.asarray(truth.faces), "l2")
+    n = 6 * 8 * 8
+    rng = np.random.default_rng(3)
+    for c in range(3):
+        h = lin.hessian(c, lam)
+        h = (h + 1e-9 * float(h.diagonal().max()) * sparse_identity(n)).tocsc()
+        v = rng.choice([-1.0, 1.0], size=(n, probes))
+        ref = np.sqrt(np.maximum(np.mean(v * spla.spsolve(h, v), axis=1), 0.0))
+        np.testing.assert_allclose(np.asarray(hu.faces)[..., c].ravel(), ref, rtol=2e-6)
