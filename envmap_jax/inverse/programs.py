@@ -19,8 +19,10 @@ numbers, bit for bit (``tests/test_programs.py``). The cache is off until
 
 Anything the cache cannot do falls back to calling the function: arguments that are
 tracers (the call sits inside a transformation), a program ``jax.export`` refuses, an
-unreadable or corrupt file (replaced), an unwritable folder. A file is written to a
-temporary name and renamed, so concurrent processes never read half a program.
+unreadable or corrupt file (replaced), an unwritable folder. A program export refuses is
+refused again, and so traced twice, in each new process: keep such functions out of it.
+A file is written to a temporary name and renamed, so concurrent processes never read
+half a program.
 """
 
 from __future__ import annotations
@@ -79,7 +81,10 @@ def _fingerprint() -> str:
 
 def program_key(fn: Callable, static: Hashable, args: tuple) -> str:
     """The cache key of ``fn(*args, static)`` (module doc): a hex digest."""
-    leaves, tree = jax.tree_util.tree_flatten(args)
+    return _key(fn, static, *jax.tree_util.tree_flatten(args))
+
+
+def _key(fn: Callable, static: Hashable, leaves: list, tree) -> str:
     avals = tuple(str(jax.typeof(leaf)) for leaf in leaves)
     # (the flags may change within a process; the source and versions do not)
     flags = (jax.config.jax_enable_x64, jax.default_backend())
@@ -133,7 +138,7 @@ def cached_call(fn: Callable, static: Hashable, *args: Any):
     leaves, tree = jax.tree_util.tree_flatten(args)
     if folder is None or any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
         return fn(*args, static)
-    key = program_key(fn, static, args)
+    key = _key(fn, static, leaves, tree)
     program = _LOADED.get(key)
     if program is None:
         path = os.path.join(folder, key + ".jaxexport")
